@@ -1,0 +1,30 @@
+"""Geometry: SE(3) helpers, intrinsics, projection and batched inverse warping."""
+
+from gpa_adapt.geometry.intrinsics import crop_intrinsics, flip_intrinsics, resize_intrinsics, scale_intrinsics
+from gpa_adapt.geometry.se3 import (
+    make_se3,
+    matrix_to_quaternion,
+    orthonormalize_rotation,
+    quaternion_to_matrix,
+    relative_pose,
+    rotation_angle,
+    se3_inverse,
+    so3_exp,
+    so3_log,
+)
+
+__all__ = [
+    "crop_intrinsics",
+    "flip_intrinsics",
+    "make_se3",
+    "matrix_to_quaternion",
+    "orthonormalize_rotation",
+    "quaternion_to_matrix",
+    "relative_pose",
+    "resize_intrinsics",
+    "rotation_angle",
+    "scale_intrinsics",
+    "se3_inverse",
+    "so3_exp",
+    "so3_log",
+]
