@@ -32,7 +32,7 @@ def _check_order(order: str) -> None:
 
 def make_se3(R: Tensor, t: Tensor) -> Tensor:
     """Stack rotation ``(..., 3, 3)`` and translation ``(..., 3)`` into ``(..., 4, 4)``."""
-    batch = torch.broadcast_shapes(R.shape[:-2], t.shape[:-1])
+    batch = (R[..., 0, 0] + t[..., 0]).shape  # broadcast without torch.broadcast_shapes (imports sympy)
     T = torch.zeros(*batch, 4, 4, dtype=R.dtype, device=R.device)
     T[..., :3, :3] = R
     T[..., :3, 3] = t

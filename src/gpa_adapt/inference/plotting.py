@@ -1,0 +1,137 @@
+"""Small OpenCV drawings for monitoring: a top-down trajectory plot and a strip of depth maps."""
+
+from __future__ import annotations
+
+import os
+from collections.abc import Sequence
+from pathlib import Path
+
+import cv2
+import numpy as np
+import torch
+
+from gpa_adapt.errors import DataError
+
+__all__ = ["colorize_depth", "plot_trajectories_topdown", "save_depth_strip"]
+
+GT_COLOR = (60, 170, 60)  # BGR green
+EST_COLOR = (40, 40, 220)  # BGR red
+WINDOW_COLORS = ((40, 40, 220), (220, 120, 30), (30, 160, 230), (180, 60, 180), (60, 200, 200))
+
+
+def _positions(traj, what: str) -> np.ndarray:
+    if isinstance(traj, torch.Tensor):
+        traj = traj.detach().cpu().double().numpy()
+    arr = np.asarray(traj, dtype=np.float64)
+    if arr.ndim == 3 and arr.shape[1:] in ((4, 4), (3, 4)):
+        arr = arr[:, :3, 3]
+    if arr.ndim != 2 or arr.shape[1] != 3 or len(arr) == 0:
+        raise DataError(f"{what} must be poses (N, 4, 4) or positions (N, 3), got shape {arr.shape}")
+    return arr
+
+
+def _write_png(path: Path, image: np.ndarray) -> Path:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    if not cv2.imwrite(str(path), image):
+        raise DataError(f"could not write image {path}")
+    return path
+
+
+def plot_trajectories_topdown(
+    gt,
+    est,
+    path: str | os.PathLike,
+    *,
+    window_ids: Sequence[int] | np.ndarray | None = None,
+    size: int = 640,
+    title: str | None = None,
+) -> Path:
+    """Draw GT (green) and estimate (red, or one colour per window) seen from above into a PNG.
+
+    ``gt`` / ``est``: poses ``(N, 4, 4)`` or positions ``(N, 3)`` (``gt`` may be None). The view is the
+    camera x-z plane (OpenCV axes: y points down), forward up, equal aspect, with a scale bar.
+    """
+    curves = [] if gt is None else [("GT", _positions(gt, "gt"))]
+    est_xyz = _positions(est, "est")
+    curves.append(("estimate", est_xyz))
+    xz = np.concatenate([c[:, [0, 2]] for _, c in curves])
+    lo, hi = xz.min(0), xz.max(0)
+    span = max(float((hi - lo).max()), 1e-6)
+    margin = 40
+    scale = (size - 2 * margin) / span
+    centre = (lo + hi) / 2
+
+    def to_pixels(xyz: np.ndarray) -> np.ndarray:
+        u = (xyz[:, 0] - centre[0]) * scale + size / 2
+        v = size / 2 - (xyz[:, 2] - centre[1]) * scale
+        return np.round(np.stack([u, v], 1)).astype(np.int32)
+
+    canvas = np.full((size, size, 3), 255, np.uint8)
+    for name, xyz in curves:
+        pts = to_pixels(xyz)
+        if name == "estimate" and window_ids is not None:
+            ids = np.asarray(window_ids)
+            for k in np.unique(ids):
+                seg = pts[ids == k]
+                color = WINDOW_COLORS[int(k) % len(WINDOW_COLORS)]
+                cv2.polylines(canvas, [seg.reshape(-1, 1, 2)], False, color, 2, cv2.LINE_AA)
+        else:
+            color = GT_COLOR if name == "GT" else EST_COLOR
+            cv2.polylines(canvas, [pts.reshape(-1, 1, 2)], False, color, 2, cv2.LINE_AA)
+        cv2.circle(canvas, tuple(int(c) for c in pts[0]), 5, (0, 0, 0), 1, cv2.LINE_AA)
+    font = cv2.FONT_HERSHEY_SIMPLEX
+    for row, (name, color) in enumerate(
+        [("GT", GT_COLOR), ("estimate", EST_COLOR)] if gt is not None else [("estimate", EST_COLOR)]
+    ):
+        cv2.putText(canvas, name, (10, 20 + 18 * row), font, 0.5, color, 1, cv2.LINE_AA)
+    if title:
+        cv2.putText(canvas, title, (10, size - 12), font, 0.5, (0, 0, 0), 1, cv2.LINE_AA)
+    bar_m = float(10 ** np.floor(np.log10(span / 4)))
+    bar_px = round(bar_m * scale)
+    cv2.line(canvas, (size - margin - bar_px, size - 18), (size - margin, size - 18), (0, 0, 0), 2)
+    cv2.putText(
+        canvas, f"{bar_m:g} m", (size - margin - bar_px, size - 24), font, 0.45, (0, 0, 0), 1, cv2.LINE_AA
+    )
+    return _write_png(Path(path), canvas)
+
+
+def colorize_depth(depth: np.ndarray, lo: float | None = None, hi: float | None = None) -> np.ndarray:
+    """``(H, W)`` depth -> ``(H, W, 3)`` uint8 BGR, coloured by inverse depth; invalid (<= 0) is black."""
+    depth = np.asarray(depth, dtype=np.float64)
+    valid = (depth > 0) & np.isfinite(depth)
+    disp = np.where(valid, 1.0 / np.where(valid, depth, 1.0), 0.0)
+    if lo is None or hi is None:
+        vals = disp[valid]
+        lo, hi = (np.percentile(vals, 2), np.percentile(vals, 98)) if vals.size else (0.0, 1.0)
+    norm = np.clip((disp - lo) / max(hi - lo, 1e-12), 0, 1)
+    colored = cv2.applyColorMap(np.round(norm * 255).astype(np.uint8), cv2.COLORMAP_MAGMA)
+    colored[~valid] = 0
+    return colored
+
+
+def save_depth_strip(depths, path: str | os.PathLike, *, images=None, max_frames: int = 8) -> Path:
+    """Save up to ``max_frames`` depth maps side by side (shared colour scale) as one PNG.
+
+    ``depths``: ``(S, H, W)`` array/tensor or a list of ``(H, W)`` maps of one size; ``images``
+    (optional, ``(S, 3, H, W)`` RGB in [0, 1]) are drawn as a row above.
+    """
+    maps = [d.detach().cpu().numpy() if isinstance(d, torch.Tensor) else np.asarray(d) for d in depths]
+    if not maps:
+        raise DataError("save_depth_strip needs at least one depth map")
+    if len(maps) > max_frames:
+        maps = [maps[i] for i in np.linspace(0, len(maps) - 1, max_frames).round().astype(int)]
+    shape = maps[0].shape
+    if any(m.shape != shape or m.ndim != 2 for m in maps):
+        raise DataError(f"depth maps must all be (H, W) of one size, got {[m.shape for m in maps]}")
+    valid = np.concatenate([1.0 / m[(m > 0) & np.isfinite(m)] for m in maps])
+    lo, hi = (np.percentile(valid, 2), np.percentile(valid, 98)) if valid.size else (0.0, 1.0)
+    strip = np.concatenate([colorize_depth(m, lo, hi) for m in maps], axis=1)
+    if images is not None:
+        imgs = images.detach().cpu().numpy() if isinstance(images, torch.Tensor) else np.asarray(images)
+        if len(imgs) > len(maps):
+            imgs = imgs[np.linspace(0, len(imgs) - 1, len(maps)).round().astype(int)]
+        rgb = np.concatenate([np.transpose(im, (1, 2, 0)) for im in imgs[: len(maps)]], axis=1)
+        bgr = np.ascontiguousarray((np.clip(rgb, 0, 1) * 255).round().astype(np.uint8)[..., ::-1])
+        if bgr.shape == strip.shape:
+            strip = np.concatenate([bgr, strip], axis=0)
+    return _write_png(Path(path), strip)

@@ -1,0 +1,271 @@
+"""Chained sliding-window inference over a whole sequence, and the ``gpa-adapt predict`` output folder."""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+from gpa_adapt.errors import ConfigError, DataError
+from gpa_adapt.inference.adapters import as_window_predictor
+from gpa_adapt.inference.chaining import CHAIN_ALIGNS, TrajectoryChainer
+from gpa_adapt.inference.outputs import PlyWriter, Progress, write_depth
+from gpa_adapt.inference.types import ChainedFrame, TrajectoryPrediction, WindowPrediction
+from gpa_adapt.trajectory_io import write_kitti, write_tum
+
+__all__ = ["default_overlap", "predict_trajectory", "run_prediction"]
+
+FrameSink = Callable[[ChainedFrame, torch.Tensor], None]
+
+
+def default_overlap(window: int) -> int:
+    """``max(1, window // 3)`` shared frames: 3 for the default window of 10."""
+    return max(1, window // 3)
+
+
+def _check_geometry(window: int, overlap: int | None) -> int:
+    if not isinstance(window, int) or window < 2:
+        raise ConfigError(f"window must be an integer >= 2 frames, got {window!r}")
+    overlap = default_overlap(window) if overlap is None else overlap
+    if not isinstance(overlap, int) or not 1 <= overlap < window:
+        raise ConfigError(
+            f"overlap must be an integer in [1, window - 1] = [1, {window - 1}], got {overlap!r}"
+        )
+    return overlap
+
+
+def predict_trajectory(
+    model: Any,
+    sequence: Any,
+    window: int = 10,
+    overlap: int | None = None,
+    align: str = "sim3",
+    resize: Any = None,
+    *,
+    step: int = 1,
+    mode: str = "resize",
+    keep_depth: bool = False,
+    on_frame: FrameSink | None = None,
+    progress: bool = True,
+    max_frames: int | None = None,
+    known_intrinsics: bool = True,
+) -> TrajectoryPrediction:
+    """Predict a whole sequence window by window and chain the windows into one trajectory.
+
+    Args:
+        model: an object with ``predict_window(images)``, a raw VGGT ``nn.Module`` or a callable
+            ``images (S, 3, H, W) -> WindowPrediction`` (see :mod:`gpa_adapt.inference.adapters`).
+        sequence: a sequence object or anything :func:`gpa_adapt.data.open_sequence` accepts.
+        window: frames per window ``S``.
+        overlap: frames shared by consecutive windows (>= 1; default ``max(1, window // 3)`` = 3 of 10:
+            enough pixels for a stable Sim(3) at ~1.4x the cost of non-overlapping windows). The last
+            window is shifted to end on the last frame, so it may share more.
+        align: how the overlap fixes each window's scale and pose: ``"sim3"`` (default: a
+            confidence-weighted Sim(3) of the shared frames' back-projected points fixes scale, rotation
+            and translation from all shared pixels at once, which is what monocular windows of arbitrary
+            scale need), ``"depth"`` (median depth ratio, pose from the first shared frame) or ``"none"``
+            (rigid, for metric predictions only). See :mod:`gpa_adapt.inference.chaining`.
+        resize, mode: network input geometry, passed to :func:`gpa_adapt.data.windows.windows`.
+        step: gap between frames inside a window (windows then cover every ``step``-th frame).
+        keep_depth: keep every frame's world-scale depth map in the result (memory grows with length;
+            default off: depth goes to ``on_frame`` and is dropped).
+        on_frame: called once per placed frame with ``(ChainedFrame, image (3, H, W))`` (streaming sink).
+        progress: show a progress bar on stderr.
+        max_frames: only use the first ``max_frames`` frames of the sequence.
+        known_intrinsics: pass the sequence's (resized) K to ``predict_window`` when it takes an
+            ``intrinsics`` argument (calibrated cameras); False lets the model predict K.
+
+    Returns:
+        :class:`TrajectoryPrediction` with camera-to-world poses in the scale of the first window.
+    """
+    from gpa_adapt.data.sequence import open_sequence
+    from gpa_adapt.data.windows import window_starts, windows
+
+    overlap = _check_geometry(window, overlap)
+    if align not in CHAIN_ALIGNS:
+        raise ConfigError(f"align must be one of {CHAIN_ALIGNS}, got {align!r}")
+    sequence = open_sequence(sequence)
+    if max_frames is not None:
+        sequence = _Truncated(sequence, max_frames)
+    stride = (window - overlap) * step
+    cover_end = step == 1
+    total = len(window_starts(len(sequence), window, step, stride, cover_end))
+    predictor = as_window_predictor(model)
+    chainer = TrajectoryChainer(align)
+    ids, poses, stamps, placed_by, depths = [], [], [], [], []
+    bar = Progress(total, f"predict {getattr(sequence, 'name', '')}".strip(), progress)
+    try:
+        for win in windows(
+            sequence, size=window, stride=stride, step=step, resize=resize, mode=mode, cover_end=cover_end
+        ):
+            images = win["images"]
+            pred = predictor(images, win["intrinsics"] if known_intrinsics else None)
+            if not isinstance(pred, WindowPrediction):
+                raise DataError(f"the model returned {type(pred).__name__}; expected a WindowPrediction")
+            if pred.intrinsics is None:
+                pred.intrinsics = win["intrinsics"]
+            frame_ids = win["frame_ids"].tolist()
+            position = {f: i for i, f in enumerate(frame_ids)}
+            for frame in chainer.push(frame_ids, pred):
+                i = position[frame.frame_id]
+                ids.append(frame.frame_id)
+                poses.append(frame.pose)
+                stamps.append(float(win["timestamps"][i]))
+                placed_by.append(frame.window)
+                if keep_depth:
+                    depths.append(frame.depth.float())
+                if on_frame is not None:
+                    on_frame(frame, images[i].detach().cpu())
+            bar.update()
+    finally:
+        bar.close()
+    order = torch.argsort(torch.tensor(ids, dtype=torch.int64), stable=True)
+    frame_ids = torch.tensor(ids, dtype=torch.int64)[order]
+    gt = sequence.gt_poses
+    return TrajectoryPrediction(
+        frame_ids=frame_ids,
+        poses=torch.stack(poses)[order],
+        timestamps=torch.tensor(stamps, dtype=torch.float64)[order],
+        window=torch.tensor(placed_by, dtype=torch.int64)[order],
+        scales=torch.tensor(chainer.scales, dtype=torch.float64),
+        gt_poses=None if gt is None else torch.as_tensor(gt, dtype=torch.float64)[frame_ids],
+        depths=[depths[i] for i in order.tolist()] if keep_depth else None,
+    )
+
+
+class _Truncated:
+    """The first ``n`` frames of a sequence (same interface)."""
+
+    def __init__(self, sequence: Any, n: int) -> None:
+        if n < 1:
+            raise ConfigError(f"max_frames must be positive, got {n}")
+        self._seq, self._n = sequence, min(n, len(sequence))
+        self.name = getattr(sequence, "name", "sequence")
+        if hasattr(sequence, "frame_array"):
+            self.frame_array = sequence.frame_array
+
+    def __len__(self) -> int:
+        return self._n
+
+    def frame(self, index: int) -> torch.Tensor:
+        return self._seq.frame(index)
+
+    @property
+    def K(self) -> torch.Tensor:  # noqa: N802 (the Sequence protocol names it K)
+        return self._seq.K
+
+    @property
+    def timestamps(self) -> torch.Tensor:
+        return torch.as_tensor(self._seq.timestamps)[: self._n]
+
+    @property
+    def gt_poses(self) -> torch.Tensor | None:
+        gt = self._seq.gt_poses
+        return None if gt is None else torch.as_tensor(gt)[: self._n]
+
+
+_OUTPUT_FILES = ("poses.txt", "poses_tum.txt", "frame_ids.txt", "points.ply", "prediction.json")
+_OUTPUT_DIRS = ("depth", "conf")
+
+
+def _prepare_out_dir(out_dir: Path, overwrite: bool) -> None:
+    if out_dir.exists() and not out_dir.is_dir():
+        raise DataError(f"output folder {out_dir} exists and is not a folder")
+    if out_dir.is_dir() and any(out_dir.iterdir()):
+        if not overwrite:
+            raise DataError(
+                f"output folder {out_dir} is not empty; choose an empty folder or pass overwrite=True"
+                " (--overwrite) to replace its prediction files"
+            )
+        for name in _OUTPUT_FILES:
+            (out_dir / name).unlink(missing_ok=True)
+        for name in _OUTPUT_DIRS:
+            if (out_dir / name).is_dir():
+                shutil.rmtree(out_dir / name)
+    out_dir.mkdir(parents=True, exist_ok=True)
+
+
+def run_prediction(
+    model: Any,
+    sequence: Any,
+    out_dir: str | os.PathLike,
+    *,
+    window: int = 10,
+    overlap: int | None = None,
+    align: str = "sim3",
+    resize: Any = None,
+    save_depth: str | None = "png",
+    save_conf: bool = False,
+    save_ply: bool = False,
+    overwrite: bool = False,
+    progress: bool = True,
+    max_frames: int | None = None,
+    ply_stride: int = 4,
+) -> Path:
+    """Run :func:`predict_trajectory` and write its outputs into ``out_dir``; returns ``out_dir``.
+
+    Files: ``poses.txt`` (KITTI, 12 numbers per frame), ``poses_tum.txt`` (TUM, the sequence's timestamps),
+    ``frame_ids.txt`` (frame index per line of ``poses.txt``), ``depth/NNNNNN.png`` (16-bit, millimetres,
+    0 = invalid) or ``.npy`` (float32 metres) when ``save_depth``, ``conf/NNNNNN.npy`` when ``save_conf``,
+    ``points.ply`` (binary little-endian, every ``ply_stride``-th pixel, lowest-confidence quarter
+    dropped) when ``save_ply``, and ``prediction.json`` (settings and per-window scales). Depth is in the
+    chained trajectory's scale. A non-empty ``out_dir`` is refused unless ``overwrite``.
+    """
+    if save_depth not in ("png", "npy", None):
+        raise ConfigError(f"save_depth must be 'png', 'npy' or None, got {save_depth!r}")
+    overlap = _check_geometry(window, overlap)
+    out_dir = Path(out_dir)
+    _prepare_out_dir(out_dir, overwrite)
+    if save_depth:
+        (out_dir / "depth").mkdir()
+    if save_conf:
+        (out_dir / "conf").mkdir()
+    ply = PlyWriter(out_dir / "points.ply", pixel_stride=ply_stride) if save_ply else None
+
+    def sink(frame: ChainedFrame, image: torch.Tensor) -> None:
+        name = f"{frame.frame_id:06d}"
+        if save_depth:
+            write_depth(out_dir / "depth" / name, frame.depth.float().numpy(), save_depth)
+        if save_conf and frame.conf is not None:
+            np.save(out_dir / "conf" / f"{name}.npy", frame.conf.float().numpy(), allow_pickle=False)
+        if ply is not None:
+            ply.add(frame, image if image.shape[-2:] == frame.depth.shape[-2:] else None)
+
+    try:
+        result = predict_trajectory(
+            model,
+            sequence,
+            window,
+            overlap,
+            align,
+            resize,
+            on_frame=sink,
+            progress=progress,
+            max_frames=max_frames,
+        )
+        if ply is not None:
+            ply.close()
+    finally:
+        if ply is not None:
+            ply.__exit__()
+    write_kitti(out_dir / "poses.txt", result.poses)
+    write_tum(out_dir / "poses_tum.txt", result.timestamps, result.poses)
+    (out_dir / "frame_ids.txt").write_text("".join(f"{i}\n" for i in result.frame_ids.tolist()))
+    meta = {
+        "frames": len(result),
+        "window": window,
+        "overlap": overlap,
+        "align": align,
+        "resize": resize if resize is None or isinstance(resize, str) else list(resize),
+        "window_scales": result.scales.tolist(),
+        "depth": save_depth,
+        "depth_unit": {"png": "millimetres (uint16)", "npy": "metres (float32)", None: None}[save_depth],
+    }
+    (out_dir / "prediction.json").write_text(json.dumps(meta, indent=2) + "\n")
+    return out_dir
