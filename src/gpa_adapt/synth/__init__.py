@@ -1,0 +1,27 @@
+"""Seeded synthetic driving sequences with exact ground truth (depth, poses, dynamic masks).
+
+``render_sequence(preset="clear", frames=40, size=(128, 416), seed=0, **knobs)`` ray-casts a
+procedural street (road with lane markings and kerbs, facades, crates, poles, trees, parked and moving
+cars, pedestrians, sky) seen from a camera 1.65 m above the road on a car that drives, turns and
+stops. ``write_kitti`` / ``read_kitti`` store and load it in the KITTI-odometry layout.
+"""
+
+from __future__ import annotations
+
+from gpa_adapt.synth.kitti_io import read_kitti, write_kitti
+from gpa_adapt.synth.presets import PRESETS, SynthKnobs, list_presets
+from gpa_adapt.synth.render import KITTI_K, KITTI_SIZE, intrinsics_for, render_sequence
+from gpa_adapt.synth.sequence import SynthSequence
+
+__all__ = [
+    "KITTI_K",
+    "KITTI_SIZE",
+    "PRESETS",
+    "SynthKnobs",
+    "SynthSequence",
+    "intrinsics_for",
+    "list_presets",
+    "read_kitti",
+    "render_sequence",
+    "write_kitti",
+]
