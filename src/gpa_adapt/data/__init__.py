@@ -1,0 +1,65 @@
+"""Reading driving video: one :class:`Sequence` abstraction over many layouts, and windows of it.
+
+``open_sequence(path)`` detects the layout (KITTI Odometry, Boreas, Brno Urban, a video file, a
+generic image folder, or the in-memory synthetic streets of :mod:`gpa_adapt.synth`) and returns a
+sequence with ``len()``, ``frame(i)``, ``K``, ``timestamps``, ``gt_poses`` and ``name``.
+:func:`windows` cuts ordered windows for inference and :class:`VideoWindowDataModule` serves random
+training windows and ordered validation/prediction windows to Lightning. New layouts are one class
+decorated with :func:`register_layout`. The data module (and Lightning) is imported on first use.
+"""
+
+from __future__ import annotations
+
+import importlib
+from typing import Any
+
+from gpa_adapt.data import boreas, brno, folder, kitti, synth, video  # noqa: F401  (register the layouts)
+from gpa_adapt.data.imagefiles import ImageFileSequence
+from gpa_adapt.data.sequence import (
+    Sequence,
+    SequenceSpec,
+    detect_layout,
+    list_layouts,
+    open_sequence,
+    parse_spec,
+    register_layout,
+)
+from gpa_adapt.data.transforms import KEEP_ASPECT, GeometryPlan, WindowAugment, flip_window, plan_geometry
+from gpa_adapt.data.video import VideoSequence
+from gpa_adapt.data.windows import WindowReader, check_window_fits, window_span, window_starts, windows
+
+_DATAMODULE_NAMES = ("RandomWindowSampler", "VideoWindowDataModule", "WindowDataset", "collate_windows")
+
+__all__ = [
+    *_DATAMODULE_NAMES,
+    "KEEP_ASPECT",
+    "GeometryPlan",
+    "ImageFileSequence",
+    "Sequence",
+    "SequenceSpec",
+    "VideoSequence",
+    "WindowAugment",
+    "WindowReader",
+    "check_window_fits",
+    "detect_layout",
+    "flip_window",
+    "list_layouts",
+    "open_sequence",
+    "parse_spec",
+    "plan_geometry",
+    "register_layout",
+    "window_span",
+    "window_starts",
+    "windows",
+]
+
+_LAZY = {name: "gpa_adapt.data.datamodule" for name in _DATAMODULE_NAMES}
+
+
+def __getattr__(name: str) -> Any:
+    module = _LAZY.get(name)
+    if module is None:
+        raise AttributeError(f"module 'gpa_adapt.data' has no attribute {name!r}")
+    value = getattr(importlib.import_module(module), name)
+    globals()[name] = value
+    return value

@@ -1,0 +1,348 @@
+"""Intrinsics, projection-matrix and timestamp files, read strictly.
+
+Every reader raises :class:`~gpa_adapt.errors.DataError` naming the file and, for text files, the
+1-based line at fault, so a bad calibration stops a run before training instead of silently
+producing wrong geometry.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import re
+from collections.abc import Mapping, Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+import yaml
+
+from gpa_adapt.errors import DataError
+
+__all__ = [
+    "INTRINSICS_FILE_NAMES",
+    "as_intrinsics",
+    "check_poses",
+    "check_timestamps",
+    "find_intrinsics_file",
+    "intrinsics_from_fov",
+    "read_intrinsics_file",
+    "read_matrix_file",
+    "read_projection_lines",
+    "read_times_file",
+    "resolve_intrinsics",
+    "timestamps_from_fps",
+]
+
+INTRINSICS_FILE_NAMES = (
+    "intrinsics.yaml",
+    "intrinsics.yml",
+    "intrinsics.json",
+    "calib.yaml",
+    "calib.yml",
+    "calib.json",
+    "camera.yaml",
+    "camera.json",
+)
+"""File names looked up next to a folder or video when no ``K=`` or ``intrinsics=`` option is given."""
+
+_MATRIX_KEYS = (
+    "K",
+    "k",
+    "camera_matrix",
+    "cameraMatrix",
+    "intrinsic_matrix",
+    "intrinsic",
+    "intrinsics",
+    "P",
+    "projection_matrix",
+)
+_SIZE_KEYS = (("image_width", "image_height"), ("width", "height"))
+
+
+def _finite_matrix(values: Any, where: str) -> np.ndarray:
+    try:
+        array = np.asarray(values, dtype=np.float64)
+    except (TypeError, ValueError) as err:
+        raise DataError(f"{where}: intrinsics must be numbers, got {values!r}") from err
+    if not np.all(np.isfinite(array)):
+        raise DataError(f"{where}: intrinsics contain non-finite values {array.tolist()}")
+    return array
+
+
+def as_intrinsics(value: Any, where: str = "K") -> torch.Tensor:
+    """``(3, 3)`` float32 intrinsics from a 3x3 / 3x4 matrix, 9 numbers, ``[fx, fy, cx, cy]`` or a mapping.
+
+    Mappings take ``fx, fy, cx, cy`` (``fy`` defaults to ``fx``) or one matrix key (``K``,
+    ``camera_matrix``, ``intrinsic``, ``P``, ... ; OpenCV ``{rows, cols, data}`` nodes are accepted).
+    ``where`` names the source in error messages.
+    """
+    if isinstance(value, Mapping):
+        return _intrinsics_from_mapping(value, where)
+    array = _finite_matrix(value.detach().cpu() if isinstance(value, torch.Tensor) else value, where)
+    if array.shape == (4,):
+        fx, fy, cx, cy = array
+        array = np.array([[fx, 0.0, cx], [0.0, fy, cy], [0.0, 0.0, 1.0]])
+    elif array.size == 9:
+        array = array.reshape(3, 3)
+    elif array.size == 12:
+        array = array.reshape(3, 4)[:, :3]
+    else:
+        raise DataError(
+            f"{where}: expected a 3x3 matrix, 9 numbers or [fx, fy, cx, cy], got shape {array.shape}"
+        )
+    if array[2, 2] != 0 and not np.allclose(array[2], [0.0, 0.0, array[2, 2]]):
+        raise DataError(f"{where}: last row of K must be [0, 0, 1], got {array[2].tolist()}")
+    if array[2, 2] <= 0:
+        raise DataError(f"{where}: K[2, 2] must be positive, got {array[2, 2]}")
+    array = array / array[2, 2]
+    if array[0, 0] <= 0 or array[1, 1] <= 0:
+        raise DataError(f"{where}: focal lengths must be positive, got fx={array[0, 0]}, fy={array[1, 1]}")
+    if array[1, 0] != 0 or array[2, 0] != 0 or array[2, 1] != 0:
+        raise DataError(f"{where}: K must be upper triangular, got {array.tolist()}")
+    return torch.tensor(array, dtype=torch.float32)
+
+
+def _opencv_node(value: Any) -> Any:
+    if isinstance(value, Mapping) and "data" in value:
+        rows, cols = value.get("rows"), value.get("cols")
+        data = list(value["data"])
+        if rows is not None and cols is not None and len(data) == int(rows) * int(cols):
+            return np.asarray(data, dtype=np.float64).reshape(int(rows), int(cols))
+        return data
+    return value
+
+
+def _intrinsics_from_mapping(mapping: Mapping[str, Any], where: str) -> torch.Tensor:
+    if "fx" in mapping:
+        missing = [key for key in ("cx", "cy") if key not in mapping]
+        if missing:
+            raise DataError(f"{where}: has fx but misses {missing} (expected fx, fy, cx, cy)")
+        fy = mapping.get("fy", mapping["fx"])
+        return as_intrinsics([mapping["fx"], fy, mapping["cx"], mapping["cy"]], where)
+    for key in _MATRIX_KEYS:
+        if key in mapping:
+            node = _opencv_node(mapping[key])
+            if isinstance(node, Mapping):
+                return _intrinsics_from_mapping(node, f"{where} key {key!r}")
+            return as_intrinsics(node, f"{where} key {key!r}")
+    raise DataError(
+        f"{where}: no intrinsics found; expected keys fx, fy, cx, cy or one of {list(_MATRIX_KEYS)}, "
+        f"got keys {sorted(mapping)}"
+    )
+
+
+def _load_mapping(path: Path) -> Mapping[str, Any]:
+    try:
+        text = path.read_text(encoding="utf-8")
+    except FileNotFoundError as err:
+        raise DataError(f"intrinsics file {path} does not exist") from err
+    except (OSError, UnicodeDecodeError) as err:
+        raise DataError(f"cannot read intrinsics file {path}: {err}") from err
+    try:
+        if path.suffix.lower() == ".json":
+            data = json.loads(text)
+        else:
+            # OpenCV FileStorage YAML: drop the "%YAML:1.0" directive and the !!opencv-matrix tags.
+            text = re.sub(r"^%YAML[:\s]\S*\s*$", "", text, count=1, flags=re.MULTILINE)
+            text = re.sub(r"!!opencv-[a-z]+", "", text)
+            data = yaml.safe_load(text)
+    except (json.JSONDecodeError, yaml.YAMLError) as err:
+        raise DataError(f"intrinsics file {path} is not valid {path.suffix[1:] or 'YAML'}: {err}") from err
+    if not isinstance(data, Mapping):
+        raise DataError(f"intrinsics file {path} must hold a mapping, got {type(data).__name__}")
+    return data
+
+
+def read_intrinsics_file(path: str | Path) -> tuple[torch.Tensor, tuple[int, int] | None]:
+    """``(K (3, 3) float32, (H, W) or None)`` from a YAML/JSON file (see :func:`as_intrinsics`).
+
+    The image size is returned when the file states it (``width``/``height`` or
+    ``image_width``/``image_height``) so callers can reject intrinsics made for another resolution.
+    """
+    path = Path(path)
+    data = _load_mapping(path)
+    K = as_intrinsics(data, f"intrinsics file {path}")
+    size = None
+    for w_key, h_key in _SIZE_KEYS:
+        if w_key in data and h_key in data:
+            size = (int(data[h_key]), int(data[w_key]))
+            break
+    return K, size
+
+
+def find_intrinsics_file(*folders: Path) -> Path | None:
+    """First of :data:`INTRINSICS_FILE_NAMES` found in ``folders`` (searched in order)."""
+    for folder in folders:
+        for name in INTRINSICS_FILE_NAMES:
+            candidate = folder / name
+            if candidate.is_file():
+                return candidate
+    return None
+
+
+def _read_lines(path: Path, what: str) -> list[tuple[int, str]]:
+    try:
+        text = path.read_text(encoding="utf-8")
+    except FileNotFoundError as err:
+        raise DataError(f"{what} {path} does not exist") from err
+    except (OSError, UnicodeDecodeError) as err:
+        raise DataError(f"cannot read {what} {path}: {err}") from err
+    lines = []
+    for number, line in enumerate(text.splitlines(), start=1):
+        stripped = line.strip()
+        if stripped and not stripped.startswith("#"):
+            lines.append((number, stripped))
+    return lines
+
+
+def _numbers(tokens: Sequence[str], path: Path, number: int) -> np.ndarray:
+    try:
+        values = np.array([float(token) for token in tokens], dtype=np.float64)
+    except ValueError as err:
+        raise DataError(f"{path} line {number}: expected numbers, got {' '.join(tokens)!r}") from err
+    if not np.all(np.isfinite(values)):
+        raise DataError(f"{path} line {number}: non-finite value in {' '.join(tokens)!r}")
+    return values
+
+
+def read_projection_lines(path: str | Path) -> dict[str, np.ndarray]:
+    """KITTI ``calib.txt``: ``{"P0": (3, 4), ...}`` from ``"P0: 12 numbers"`` lines.
+
+    Unlabeled lines of 12 numbers (the kitti-06-clip variant) are named ``P0``, ``P1``, ... in
+    order. Other labelled lines (``Tr:``) are kept under their label when they hold 12 numbers.
+    """
+    path = Path(path)
+    matrices: dict[str, np.ndarray] = {}
+    unlabeled = 0
+    for number, line in _read_lines(path, "calibration file"):
+        label, colon, rest = line.partition(":")
+        if colon:
+            label = label.strip()
+            tokens = rest.split()
+        else:
+            label, tokens = f"P{unlabeled}", line.split()
+            unlabeled += 1
+        if len(tokens) != 12:
+            raise DataError(
+                f"{path} line {number}: expected 12 numbers for {label!r} (a 3x4 matrix), got {len(tokens)}"
+            )
+        matrices[label] = _numbers(tokens, path, number).reshape(3, 4)
+    if not matrices:
+        raise DataError(f"calibration file {path} holds no projection matrices")
+    return matrices
+
+
+def read_matrix_file(path: str | Path, what: str = "matrix file") -> np.ndarray:
+    """A whitespace/comma separated matrix, one row per line (e.g. Boreas ``P_camera.txt``)."""
+    path = Path(path)
+    rows = []
+    width = None
+    for number, line in _read_lines(path, what):
+        tokens = line.replace(",", " ").split()
+        if width is None:
+            width = len(tokens)
+        elif len(tokens) != width:
+            raise DataError(
+                f"{path} line {number}: expected {width} numbers like the first row, got {len(tokens)}"
+            )
+        rows.append(_numbers(tokens, path, number))
+    if not rows:
+        raise DataError(f"{what} {path} is empty")
+    return np.stack(rows)
+
+
+def read_times_file(path: str | Path, column: int = 0) -> np.ndarray:
+    """``(N,)`` float64 values of one column (default the first) of a text file, one row per frame."""
+    path = Path(path)
+    values = []
+    for number, line in _read_lines(path, "timestamps file"):
+        tokens = line.replace(",", " ").split()
+        if len(tokens) <= column:
+            raise DataError(f"{path} line {number}: expected at least {column + 1} values, got {len(tokens)}")
+        values.append(_numbers([tokens[column]], path, number)[0])
+    if not values:
+        raise DataError(f"timestamps file {path} is empty")
+    return np.asarray(values, dtype=np.float64)
+
+
+def timestamps_from_fps(count: int, fps: float, start: float = 0.0) -> np.ndarray:
+    """``start + i / fps`` for ``i < count`` (float64 seconds)."""
+    if not (isinstance(fps, int | float) and math.isfinite(fps) and fps > 0):
+        raise DataError(f"fps must be a positive number, got {fps!r}")
+    return start + np.arange(count, dtype=np.float64) / float(fps)
+
+
+def check_timestamps(timestamps: np.ndarray, count: int, source: str) -> torch.Tensor:
+    """Validate ``(count,)`` finite, strictly increasing timestamps and return a float64 tensor."""
+    timestamps = np.asarray(timestamps, dtype=np.float64)
+    if timestamps.shape != (count,):
+        raise DataError(f"{source}: has {timestamps.shape[0]} timestamps but the sequence has {count} frames")
+    if not np.all(np.isfinite(timestamps)):
+        bad = int(np.flatnonzero(~np.isfinite(timestamps))[0])
+        raise DataError(f"{source}: timestamp {bad} is not finite")
+    steps = np.diff(timestamps)
+    if np.any(steps <= 0):
+        bad = int(np.flatnonzero(steps <= 0)[0])
+        raise DataError(
+            f"{source}: timestamps are not strictly increasing: frame {bad + 1} has "
+            f"{float(timestamps[bad + 1])!r} after {float(timestamps[bad])!r} at frame {bad}"
+        )
+    return torch.from_numpy(timestamps.copy())
+
+
+def check_poses(poses: np.ndarray, count: int, source: str) -> torch.Tensor:
+    """Validate ``(count, 4, 4)`` camera-to-world poses and return a float64 tensor."""
+    poses = np.asarray(poses, dtype=np.float64)
+    if poses.ndim != 3 or poses.shape[1:] != (4, 4):
+        raise DataError(f"{source}: poses must have shape (N, 4, 4), got {poses.shape}")
+    if poses.shape[0] != count:
+        raise DataError(f"{source}: has {poses.shape[0]} poses but the sequence has {count} frames")
+    if not np.all(np.isfinite(poses)):
+        raise DataError(f"{source}: poses contain non-finite values")
+    return torch.from_numpy(poses.copy())
+
+
+def intrinsics_from_fov(fov_deg: float, image_hw: tuple[int, int]) -> torch.Tensor:
+    """Square-pixel intrinsics with a centred principal point for a horizontal field of view."""
+    if not (isinstance(fov_deg, int | float) and 0 < fov_deg < 180):
+        raise DataError(f"fov_deg must be a horizontal field of view in (0, 180) degrees, got {fov_deg!r}")
+    height, width = image_hw
+    focal = (width / 2.0) / math.tan(math.radians(fov_deg) / 2.0)
+    return as_intrinsics([focal, focal, (width - 1) / 2.0, (height - 1) / 2.0], "fov_deg")
+
+
+def resolve_intrinsics(
+    K: Any,
+    intrinsics: str | Path | None,
+    fov_deg: float | None,
+    search: Sequence[Path],
+    image_hw: tuple[int, int],
+    where: str,
+) -> torch.Tensor:
+    """Intrinsics from ``K=`` (first), an ``intrinsics=`` file, ``fov_deg=``, or a file found in ``search``.
+
+    A file that states an image size different from the frames' ``image_hw`` is rejected: intrinsics
+    for another resolution would silently give wrong geometry.
+    """
+    if K is not None:
+        return as_intrinsics(K, f"{where}: option K")
+    path = Path(intrinsics) if intrinsics is not None else None
+    if path is None and fov_deg is not None:
+        return intrinsics_from_fov(fov_deg, image_hw)
+    if path is None:
+        path = find_intrinsics_file(*search)
+    if path is None:
+        raise DataError(
+            f"{where}: no intrinsics; put one of {list(INTRINSICS_FILE_NAMES[:3])} "
+            f"(fx, fy, cx, cy or a 3x3 K) in {search[0] if search else 'the folder'}, or pass "
+            "K=[[fx, 0, cx], [0, fy, cy], [0, 0, 1]], intrinsics=<file> or fov_deg=<horizontal field of view>"
+        )
+    K_file, size = read_intrinsics_file(path)
+    if size is not None and size != tuple(image_hw):
+        raise DataError(
+            f"intrinsics file {path} is for {size[1]}x{size[0]} (WxH) images but the frames of {where} are "
+            f"{image_hw[1]}x{image_hw[0]}"
+        )
+    return K_file
