@@ -1,0 +1,390 @@
+"""``GPALoss``: the paper's objective assembled from registered terms.
+
+For every sampled pair (t, s) and pixel p the per-source cost is
+
+    C_s(p) = w_{t,s} · Σ_k λ_k · map_k(p)            (pixel terms, e.g. photo·(1-geo) and geo)
+
+with ``w_{t,s}`` the product of the weight terms (decay). The per-target cost is the aggregation
+over the valid sources (min), the valid set V is "some source valid" AND every mask term
+(auto-mask), the reconstruction is
+
+    L_recon = (1/|V|) Σ_{p∈V} ρ_t · C_t(p) · agg_s C_s(p)
+
+(``C_t`` confidence when present, ``ρ_t`` the direction weight: 1 for forward targets,
+``lambda_rev`` for reverse targets), and the total adds ``λ_c · mean_V(-log C_t)`` and every scalar
+term ``λ_k · value_k`` (smoothness, pose auxiliaries, custom terms).
+"""
+
+from __future__ import annotations
+
+import copy
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass, field
+from typing import Any
+
+import torch
+from torch import Tensor, nn
+
+from gpa_adapt.errors import ConfigError
+from gpa_adapt.geometry.warp import inverse_warp_window
+from gpa_adapt.losses.confidence import ConfidenceTerm
+from gpa_adapt.losses.context import LossContext, as_loss_batch
+from gpa_adapt.losses.registry import build_loss_term, get_loss_term
+from gpa_adapt.sampling import PairSet, sample_pairs
+
+__all__ = ["GPALoss", "LossOutput", "default_loss_config"]
+
+_TOP_LEVEL_KEYS = ("terms", "sampling", "aggregation", "min_depth")
+_SAMPLING_KEYS = ("mode", "num_anchors", "lambda_rev", "max_sources", "anchors")
+
+
+def default_loss_config() -> dict[str, Any]:
+    """The paper's full objective in mapping form (what ``GPALoss()`` builds).
+
+    Values the paper does not state are Monodepth2 / SC-Depth defaults or documented choices:
+    ``geo`` 0.1 and the detached ``1 - geo`` (sc_depth_pl), ``smooth`` 1e-3 (Monodepth2), decay
+    ``alpha`` 0.1, ``conf`` 0.05, ``lambda_rev`` 1 (every target pixel counts the same, which is the
+    paper's single average over V), 3 anchors (the S=10 setting), and weak pose auxiliaries
+    (``cycle`` 0.1, ``pose_smooth`` 0.01, ``intrinsics`` 0.01) since the paper only calls them weak.
+    """
+    return {
+        "terms": {
+            "photo": {
+                "weight": 1.0,
+                "ssim_weight": 0.85,
+                "geometric_weighting": True,
+                "detach_geometric_weight": True,
+            },
+            "geo": {"weight": 0.1},
+            "decay": {"enabled": True, "alpha": 0.1},
+            "automask": {"enabled": True, "noise": 1e-5},
+            "conf": {"weight": 0.05, "activation": "identity"},
+            "smooth": {"weight": 1e-3},
+            "cycle": {"weight": 0.1, "translation_weight": 1.0},
+            "pose_smooth": {"weight": 0.01, "translation_weight": 1.0},
+            "intrinsics": {"weight": 0.01},
+        },
+        "sampling": {"mode": "bidirectional", "num_anchors": 3, "lambda_rev": 1.0, "max_sources": None},
+        "aggregation": {"name": "min_select", "mode": "min", "tau": 0.02},
+        "min_depth": 1e-3,
+    }
+
+
+@dataclass
+class LossOutput:
+    """Result of :class:`GPALoss`.
+
+    Attributes:
+        total: scalar loss to back-propagate.
+        parts: detached scalar tensors for logging: every term's (unweighted) value, ``recon``,
+            ``valid_fraction`` (|V| over all target pixels), ``warp_valid_fraction``,
+            ``automask_fraction`` (share of warpable pixels removed by masks), ``winner_gap_mean``
+            (mean ``|t - s|`` of the winning source over V) and ``winner_gap/<g>`` (share of V won
+            by sources ``g`` frames away), ``<term>_active`` (0 where an optional input is absent).
+        maps: detached per-target maps ``loss`` (final cost, 0 outside V) and ``valid`` (V), both
+            ``(B, T, H, W)``, plus ``targets`` ``(T,)`` for visualisation.
+    """
+
+    total: Tensor
+    parts: dict[str, Tensor] = field(default_factory=dict)
+    maps: dict[str, Tensor] = field(default_factory=dict)
+
+
+def _plain(cfg: Any) -> Any:
+    """Turn omegaconf containers into plain dicts / lists (other inputs pass through)."""
+    try:
+        from omegaconf import DictConfig, ListConfig, OmegaConf
+    except ImportError:  # pragma: no cover - omegaconf is a dependency
+        return cfg
+    if isinstance(cfg, DictConfig | ListConfig):
+        return OmegaConf.to_container(cfg, resolve=True)
+    return cfg
+
+
+def _term_specs(terms: Any) -> list[dict[str, Any]]:
+    """Normalise the list or mapping form of ``terms`` into a list of ``{name, ...}`` dicts."""
+    terms = _plain(terms)
+    if isinstance(terms, Mapping):
+        specs = []
+        for name, options in terms.items():
+            options = _plain(options)
+            if options is None:
+                options = {}
+            if not isinstance(options, Mapping):
+                raise ConfigError(f"loss.terms.{name} must be a mapping of options, got {options!r}")
+            specs.append({"name": str(name), **options})
+        return specs
+    if isinstance(terms, Sequence) and not isinstance(terms, str):
+        specs = []
+        for i, spec in enumerate(terms):
+            spec = _plain(spec)
+            if not isinstance(spec, Mapping) or "name" not in spec:
+                raise ConfigError(f"loss.terms[{i}] must be a mapping with a 'name' key, got {spec!r}")
+            specs.append(dict(spec))
+        return specs
+    raise ConfigError(
+        f"loss.terms must be a list of {{name, weight, ...}} or a mapping, got {type(terms).__name__}"
+    )
+
+
+def _merge(base: dict[str, Any], update: Mapping[str, Any]) -> dict[str, Any]:
+    out = copy.deepcopy(base)
+    for key, value in update.items():
+        value = _plain(value)
+        if isinstance(value, Mapping) and isinstance(out.get(key), Mapping):
+            out[key] = _merge(out[key], value)
+        else:
+            out[key] = copy.deepcopy(value)
+    return out
+
+
+def _validate_sampling(sampling: Mapping[str, Any]) -> None:
+    """Fail at construction, not at the first batch, on bad sampling values."""
+    unknown = sorted(set(sampling) - set(_SAMPLING_KEYS))
+    if unknown:
+        raise ConfigError(f"loss.sampling: unknown keys {unknown}; allowed {list(_SAMPLING_KEYS)}")
+    anchors = sampling.get("anchors") or []
+    frames = max([2, int(sampling.get("num_anchors") or 1), *(int(a) + 1 for a in anchors)])
+    sample_pairs(frames, **sampling)
+
+
+class GPALoss(nn.Module):
+    """The GPA-VGGT training objective (see the module docstring for the equations).
+
+    Args:
+        terms: term specs, list form ``[{name, weight, enabled, **options}]`` or mapping form
+            ``{name: {weight, enabled, **options}}``; used exactly as given (None: the paper's
+            terms). A term with ``weight: 0`` or ``enabled: false`` is off.
+        sampling: keyword arguments of :func:`gpa_adapt.sampling.sample_pairs` (``mode``,
+            ``num_anchors``, ``lambda_rev``, ``max_sources``, ``anchors``).
+        aggregation: ``{name: min_select, mode: min|mean|softmin, tau}``.
+        min_depth: depths at or below it are invalid in the warps.
+
+    Example:
+        >>> loss = GPALoss.from_config({"aggregation": {"mode": "mean"}})  # doctest: +SKIP
+        >>> out = loss({"images": x, "depth": d, "poses": P, "intrinsics": K})  # doctest: +SKIP
+        >>> out.total.backward()  # doctest: +SKIP
+    """
+
+    def __init__(
+        self,
+        terms: Sequence[Mapping[str, Any]] | Mapping[str, Any] | None = None,
+        *,
+        sampling: Mapping[str, Any] | None = None,
+        aggregation: Mapping[str, Any] | None = None,
+        min_depth: float = 1e-3,
+    ) -> None:
+        super().__init__()
+        defaults = default_loss_config()
+        specs = _term_specs(defaults["terms"] if terms is None else terms)
+        sampling = dict(defaults["sampling"] if sampling is None else _plain(sampling))
+        aggregation = dict(defaults["aggregation"] if aggregation is None else _plain(aggregation))
+        _validate_sampling(sampling)
+        self.sampling = sampling
+        self.min_depth = float(min_depth)
+
+        aggregation_name = aggregation.pop("name", "min_select")
+        if get_loss_term(aggregation_name).kind != "aggregation":
+            raise ConfigError(f"loss.aggregation.name {aggregation_name!r} is not an aggregation term")
+        self.aggregator = build_loss_term(aggregation_name, aggregation)
+
+        self.terms = nn.ModuleDict()
+        self.weights: dict[str, float] = {}
+        self.kinds: dict[str, str] = {}
+        seen: set[str] = set()
+        for spec in specs:
+            spec = dict(spec)
+            name = str(spec.pop("name"))
+            if name in seen:
+                raise ConfigError(f"loss.terms: term {name!r} is listed twice")
+            seen.add(name)
+            weight = spec.pop("weight", 1.0)
+            enabled = spec.pop("enabled", True)
+            try:
+                weight = float(weight)
+            except (TypeError, ValueError) as exc:
+                raise ConfigError(f"loss.terms.{name}.weight must be a number, got {weight!r}") from exc
+            if not isinstance(enabled, bool):
+                raise ConfigError(f"loss.terms.{name}.enabled must be true or false, got {enabled!r}")
+            if not enabled or weight == 0.0:
+                continue
+            term = build_loss_term(name, spec)
+            if term.kind == "aggregation":
+                raise ConfigError(f"loss.terms.{name} is an aggregation; set it under loss.aggregation.name")
+            self.terms[name] = term
+            self.weights[name] = weight
+            self.kinds[name] = term.kind
+        photo = dict(self.terms).get("photo")
+        self.ssim_weight = float(getattr(photo, "ssim_weight", 0.85))
+        self._pair_cache: dict[tuple[int, str], PairSet] = {}
+
+    @classmethod
+    def from_config(cls, cfg: Any = None) -> GPALoss:
+        """Build from a recipe's ``loss`` section.
+
+        ``cfg`` may be None (the paper's objective), a list of ``{name, weight, **options}`` (exactly
+        these terms, default sampling and aggregation) or a mapping ``{terms, sampling,
+        aggregation, min_depth}``. The mapping form is merged over :func:`default_loss_config` (so
+        ``{"aggregation": {"mode": "mean"}}`` is the full objective with mean aggregation), except
+        that a ``terms`` *list* inside it replaces the default terms. omegaconf containers work.
+        """
+        cfg = _plain(cfg)
+        if cfg is None:
+            return cls()
+        if isinstance(cfg, Sequence) and not isinstance(cfg, str):
+            return cls(terms=cfg)
+        if not isinstance(cfg, Mapping):
+            raise ConfigError(f"loss config must be a mapping or a list of terms, got {type(cfg).__name__}")
+        unknown = sorted(set(cfg) - set(_TOP_LEVEL_KEYS))
+        if unknown:
+            raise ConfigError(f"loss: unknown keys {unknown}; allowed {list(_TOP_LEVEL_KEYS)}")
+        defaults = default_loss_config()
+        terms = _plain(cfg.get("terms"))
+        if terms is None:
+            terms = defaults["terms"]
+        elif isinstance(terms, Mapping):
+            terms = _merge(defaults["terms"], terms)
+        merged = _merge(defaults, {k: v for k, v in cfg.items() if k != "terms"})
+        return cls(
+            terms=terms,
+            sampling=merged["sampling"],
+            aggregation=merged["aggregation"],
+            min_depth=merged["min_depth"],
+        )
+
+    def pairs(self, num_frames: int, device: torch.device | str = "cpu") -> PairSet:
+        """The (cached) :class:`~gpa_adapt.sampling.PairSet` for windows of ``num_frames``."""
+        key = (num_frames, str(device))
+        if key not in self._pair_cache:
+            self._pair_cache[key] = sample_pairs(num_frames, **self.sampling, device=device)
+        return self._pair_cache[key]
+
+    def _of_kind(self, kind: str) -> list[tuple[str, nn.Module, float]]:
+        return [
+            (name, term, self.weights[name]) for name, term in self.terms.items() if self.kinds[name] == kind
+        ]
+
+    def forward(self, batch: Any) -> LossOutput:
+        """Compute the loss of a batch (mapping, dataclass or object with the documented fields).
+
+        Args:
+            batch: ``images`` (B, S, 3, H, W) in [0, 1], ``depth`` (B, S, H, W) metric, ``poses``
+                (B, S, 4, 4) camera-to-world relative to frame 0, ``intrinsics`` (B, 3, 3) or
+                (B, S, 3, 3) (used for the warps); optional ``conf`` (B, S, H, W),
+                ``pred_intrinsics`` (B, 3, 3) / (B, S, 3, 3), ``poses_reverse`` (B, S, 4, 4).
+
+        Returns:
+            :class:`LossOutput`.
+        """
+        data = as_loss_batch(batch)
+        b, s, h, w = data.shape
+        pairs = self.pairs(s, data.images.device)
+        warp = inverse_warp_window(
+            data.images, data.depth, data.poses, data.intrinsics, pairs.target_idx, pairs.source_idx,
+            min_depth=self.min_depth,
+        )  # fmt: skip
+        ctx = LossContext(data, pairs, warp, ssim_weight=self.ssim_weight, aggregate_fn=self.aggregator)
+        parts: dict[str, Tensor] = {}
+        zero = data.images.new_zeros(())
+        total = zero
+        parts["warp_valid_fraction"] = warp.valid.float().mean()
+        parts["num_pairs"] = zero + pairs.num_pairs
+
+        cost = self._pixel_cost(ctx, parts)
+        if cost is not None:
+            recon_total, maps = self._reconstruction(ctx, cost, parts)
+            total = total + recon_total
+        else:
+            ctx.target_valid = torch.zeros(
+                b, pairs.targets.numel(), h, w, dtype=torch.bool, device=zero.device
+            )
+            maps = {}
+
+        for name, term, weight in self._of_kind("scalar"):
+            value = term(ctx)
+            if value is None:
+                parts[name] = zero
+                parts[f"{name}_active"] = zero
+                continue
+            if not isinstance(value, Tensor) or value.dim() != 0:
+                raise ConfigError(
+                    f"loss term {name!r} (kind 'scalar') must return a 0-dim tensor or None, "
+                    f"got {getattr(value, 'shape', type(value).__name__)}"
+                )
+            parts[name] = value
+            parts[f"{name}_active"] = zero + 1
+            total = total + weight * value
+        parts["total"] = total
+        return LossOutput(total=total, parts={k: v.detach() for k, v in parts.items()}, maps=maps)
+
+    def _pixel_cost(self, ctx: LossContext, parts: dict[str, Tensor]) -> Tensor | None:
+        """``Σ_k λ_k map_k`` over the pixel terms, ``(B, P, H, W)`` (None without pixel terms)."""
+        valid_pairs = ctx.valid
+        pair_count = valid_pairs.sum().clamp(min=1)
+        cost = None
+        for name, term, weight in self._of_kind("pixel"):
+            value = term(ctx)
+            if not isinstance(value, Tensor) or value.shape != valid_pairs.shape:
+                raise ConfigError(
+                    f"loss term {name!r} (kind 'pixel') must return a (B, P, H, W) = "
+                    f"{tuple(valid_pairs.shape)} tensor, got {getattr(value, 'shape', type(value).__name__)}"
+                )
+            parts[name] = value.detach().masked_fill(~valid_pairs, 0.0).sum() / pair_count
+            cost = weight * value if cost is None else cost + weight * value
+        return cost
+
+    def _reconstruction(
+        self, ctx: LossContext, cost: Tensor, parts: dict[str, Tensor]
+    ) -> tuple[Tensor, dict[str, Tensor]]:
+        """Decay, source selection, masks and confidence: ``L_recon + λ_c · E_V[-log C]`` and maps."""
+        pairs = ctx.pairs
+        zero = cost.new_zeros(())
+        total = zero
+        for name, term, _ in self._of_kind("weight"):
+            factor = term(ctx)
+            if factor.dim() == 1:
+                factor = factor[None, :, None, None]
+            parts[f"{name}_mean"] = factor.mean()
+            cost = cost * factor
+        selected = ctx.aggregate(cost, ctx.valid)
+        valid = selected.valid
+        for name, term, _ in self._of_kind("mask"):
+            keep = term(ctx)
+            parts[f"{name}_fraction"] = (valid & ~keep).sum() / valid.sum().clamp(min=1)
+            valid = valid & keep
+        ctx.target_valid = valid
+        final = selected.value
+        for name, term, weight in self._of_kind("confidence"):
+            conf = term(ctx)
+            if conf is None:
+                parts[name] = zero
+                parts[f"{name}_active"] = zero
+                continue
+            ctx.confidence = conf if ctx.confidence is None else ctx.confidence * conf
+            final = final * conf
+            reg = ConfidenceTerm.regulariser(conf, valid)
+            parts[name] = reg
+            parts[f"{name}_mean"] = torch.where(valid, conf, zero).sum() / valid.sum().clamp(min=1)
+            parts[f"{name}_active"] = zero + 1
+            total = total + weight * reg
+        direction = pairs.target_weight.to(final.dtype)[None, :, None, None]
+        final_map = (direction * final).masked_fill(~valid, 0.0)
+        recon = final_map.sum() / valid.sum().clamp(min=1)
+        parts["recon"] = recon
+        parts["valid_fraction"] = valid.float().mean()
+        self._winner_stats(parts, pairs, selected.winner, valid)
+        return total + recon, {"loss": final_map.detach(), "valid": valid, "targets": pairs.targets}
+
+    @staticmethod
+    def _winner_stats(parts: dict[str, Tensor], pairs: PairSet, winner: Tensor, valid: Tensor) -> None:
+        gap = pairs.time_gap.to(winner.device)[winner].flatten()
+        weight = valid.flatten().float()
+        count = weight.sum().clamp(min=1)
+        parts["winner_gap_mean"] = (gap.float() * weight).sum() / count
+        histogram = weight.new_zeros(pairs.num_frames).scatter_add_(0, gap, weight) / count
+        for g in range(1, pairs.num_frames):
+            parts[f"winner_gap/{g}"] = histogram[g]
+
+    def extra_repr(self) -> str:
+        weights = ", ".join(f"{name}={weight:g}" for name, weight in self.weights.items())
+        return f"weights({weights}), sampling={self.sampling}"

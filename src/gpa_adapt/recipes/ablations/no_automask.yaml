@@ -1,0 +1,4 @@
+# Ablation (paper Table IV): w/o auto-mask.
+defaults: [kitti]
+loss:
+  terms: {automask: {enabled: false}}
