@@ -1,0 +1,21 @@
+#!/usr/bin/env bash
+# Prepared one-call GPU check (H100 / H200, at most ~8 minutes): VGGT-1B random weights,
+# windowed inference FPS at 518x154 and 518x518 (bf16, with / without token merging) and
+# training-step time + peak memory for heads / heads+global / full, next to the memory plan.
+#   bash benchmarks/gpu.sh            # log and JSON go to $OUT if set, else ./gpu-check-logs
+set -euo pipefail
+export PYTHONUNBUFFERED=1
+cd "$(dirname "$0")/.."
+LOG_DIR="${OUT:-$PWD/gpu-check-logs}"
+mkdir -p "$LOG_DIR"
+LOG="$LOG_DIR/gpu_check.log"
+PY="${PYTHON:-python}"
+if ! "$PY" -c "import gpa_adapt" 2>/dev/null; then
+    "$PY" -m pip install -e . --no-deps -q 2>&1 | tail -n 3 | tee -a "$LOG"
+fi
+{
+    date -u
+    nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv || true
+    "$PY" -c "import torch; print('torch', torch.__version__, 'cuda', torch.version.cuda, torch.cuda.is_available())"
+} 2>&1 | tee -a "$LOG"
+timeout 470 "$PY" benchmarks/gpu_check.py --device cuda --out "$LOG_DIR/gpu_check.json" 2>&1 | tee -a "$LOG"

@@ -1,0 +1,211 @@
+"""One-shot GPU check: VGGT-1B (random weights) inference FPS and training-step time / peak memory.
+
+* Inference: windows of ``S = 10`` frames at 518x154 and 518x518 (W x H), bf16 autocast, with and
+  without token merging; FPS = frames per second after warm-up (``torch.cuda.synchronize``).
+* Training: one AdamW(fused) step on camera + depth heads, heads + global blocks, and everything
+  (with and without activation checkpointing), loss = the GPA objective (``GPALoss``) on the
+  network's own depth / poses / intrinsics (a depth + pose surrogate if it is unavailable; the
+  table says which). Peak = ``torch.cuda.max_memory_allocated`` of the steady-state step, printed
+  next to :func:`gpa_adapt.plan.plan_memory`'s ``peak``.
+
+    python benchmarks/gpu_check.py                         # CUDA, VGGT-1B (a few minutes on an H100)
+    python benchmarks/gpu_check.py --device cpu --quick    # tiny preset, logic check on CPU
+"""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import json
+import time
+from pathlib import Path
+
+import torch
+
+from gpa_adapt.backbone import VGGTConfig, build_vggt, pose_encoding_to_extri_intri
+from gpa_adapt.backbone.merging import enable_token_merging
+from gpa_adapt.plan import _matches, plan_memory
+
+HEADS = ["camera_head*", "depth_head*"]
+TRAINABLE_SETS = {
+    "heads": HEADS,
+    "heads+global": ["aggregator.global_blocks.*", *HEADS],
+    "full": ["*"],
+}
+
+
+def _sync(device: torch.device) -> None:
+    if device.type == "cuda":
+        torch.cuda.synchronize(device)
+
+
+def _autocast(device: torch.device, enabled: bool):
+    if not enabled:
+        return contextlib.nullcontext()
+    return torch.autocast(device_type=device.type, dtype=torch.bfloat16)
+
+
+def inference_fps(model, device, hw, frames, merging, bf16, iters) -> dict:
+    """Frames per second of windowed no-grad inference (camera + depth heads)."""
+    images = torch.rand(1, frames, 3, *hw, device=device)
+    handle = enable_token_merging(model, ratio=0.5) if merging else None
+    try:
+        with torch.no_grad(), _autocast(device, bf16):
+            model(images)
+            _sync(device)
+            if device.type == "cuda":
+                torch.cuda.reset_peak_memory_stats(device)
+            start = time.perf_counter()
+            for _ in range(iters):
+                model(images)
+            _sync(device)
+        seconds = (time.perf_counter() - start) / iters
+    finally:
+        if handle is not None:
+            handle.remove()
+    peak = torch.cuda.max_memory_allocated(device) if device.type == "cuda" else None
+    return {"fps": frames / seconds, "window_s": seconds, "peak_bytes": peak}
+
+
+def _gpa_loss():
+    try:
+        from gpa_adapt.geometry.se3 import se3_inverse
+        from gpa_adapt.losses import GPALoss
+
+        return GPALoss(), se3_inverse
+    except Exception:  # the surrogate keeps the check useful if the objective cannot be built
+        return None, None
+
+
+def known_intrinsics(hw: tuple[int, int], device: torch.device) -> torch.Tensor:
+    """Dataset-style intrinsics ``(1, 3, 3)``: focal 0.9 W, principal point at the centre."""
+    height, width = hw
+    K = torch.tensor([[0.9 * width, 0.0, (width - 1) / 2], [0.0, 0.9 * width, (height - 1) / 2], [0, 0, 1]])
+    return K[None].to(device)
+
+
+def step_loss(model, images, loss_fn, se3_inverse) -> torch.Tensor:
+    """GPA objective on the network's own depth and poses (or a depth + pose surrogate).
+
+    The warps use known intrinsics, as in training on a calibrated dataset: a random network's
+    field of view can be 0, i.e. an infinite focal length.
+    """
+    out = model(images)
+    depth = out["depth"][..., 0]
+    if loss_fn is None:
+        return depth.mean() + out["pose_enc"].square().mean()
+    w2c, _ = pose_encoding_to_extri_intri(out["pose_enc"], tuple(images.shape[-2:]))
+    K = known_intrinsics(tuple(images.shape[-2:]), images.device)
+    bottom = torch.tensor([0.0, 0.0, 0.0, 1.0], device=w2c.device, dtype=w2c.dtype)
+    w2c = torch.cat([w2c, bottom.expand(*w2c.shape[:-2], 1, 4)], dim=-2)
+    c2w = se3_inverse(w2c)
+    c2w = se3_inverse(c2w[:, :1]) @ c2w  # relative to frame 0
+    batch = {"images": images, "depth": depth, "poses": c2w, "intrinsics": K, "conf": out["depth_conf"]}
+    return loss_fn(batch).total
+
+
+def training_step(model, device, hw, frames, trainable, checkpointing, bf16, steps) -> dict:
+    """Steady-state time and peak memory of a step (after one warm-up step that creates the states)."""
+    for name, p in model.named_parameters():
+        p.requires_grad_(_matches(name, trainable) and name != "aggregator.patch_embed.mask_token")
+    model.train()
+    model.aggregator.gradient_checkpointing = checkpointing
+    params = [p for p in model.parameters() if p.requires_grad]
+    optimizer = torch.optim.AdamW(params, lr=1e-5, fused=device.type == "cuda")
+    loss_fn, se3_inverse = _gpa_loss()
+    images = torch.rand(1, frames, 3, *hw, device=device)
+    peak = None
+    try:
+        for i in range(steps + 1):
+            if i == 1:
+                _sync(device)
+                if device.type == "cuda":
+                    torch.cuda.reset_peak_memory_stats(device)
+                start = time.perf_counter()
+            with _autocast(device, bf16):
+                loss = step_loss(model, images, loss_fn, se3_inverse)
+            loss.backward()
+            optimizer.step()
+            optimizer.zero_grad(set_to_none=True)
+        _sync(device)
+        seconds = (time.perf_counter() - start) / steps
+        if device.type == "cuda":
+            peak = torch.cuda.max_memory_allocated(device)
+        result = {"step_s": seconds, "peak_bytes": peak, "loss": "GPALoss" if loss_fn else "surrogate"}
+    except torch.OutOfMemoryError:
+        result = {"step_s": float("nan"), "peak_bytes": None, "loss": "OOM"}
+    finally:
+        del optimizer
+        model.aggregator.gradient_checkpointing = False
+        if device.type == "cuda":
+            torch.cuda.empty_cache()
+    return result
+
+
+def main(argv: list[str] | None = None) -> list[dict]:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--device", default="cuda")
+    parser.add_argument("--quick", action="store_true", help="tiny preset and tiny images (logic check)")
+    parser.add_argument("--out", default=None, help="write the rows as JSON here")
+    args = parser.parse_args(argv)
+    device = torch.device(args.device)
+    bf16 = device.type == "cuda"
+    if args.quick:
+        config = VGGTConfig.preset("tiny").with_heads(["camera", "depth"])
+        sizes, frames, iters, steps = [(28, 42), (42, 42)], 4, 2, 1
+    else:
+        config = VGGTConfig.preset("vggt-1b").with_heads(["camera", "depth"])
+        sizes, frames, iters, steps = [(154, 518), (518, 518)], 10, 5, 2
+    torch.manual_seed(0)
+    with torch.device(device):
+        model = build_vggt(config).eval()
+    rows: list[dict] = []
+    for hw in sizes:
+        for merging in (False, True):
+            r = inference_fps(model, device, hw, frames, merging, bf16, iters)
+            rows.append({"kind": "inference", "image": f"{hw[1]}x{hw[0]}", "merging": merging, **r})
+            print(f"inference {hw[1]}x{hw[0]} merging={merging}: {r['fps']:.1f} FPS", flush=True)
+    precision = "bf16-mixed" if bf16 else "32-true"
+    train_hw = sizes[0]
+    for name, trainable in TRAINABLE_SETS.items():
+        for checkpointing in (False, True) if name == "full" else (False,):
+            r = training_step(model, device, train_hw, frames, trainable, checkpointing, bf16, steps)
+            plan = plan_memory(
+                config,
+                trainable,
+                window=frames,
+                image_hw=train_hw,
+                precision=precision,
+                checkpointing=checkpointing,
+            )
+            rows.append(
+                {
+                    "kind": "train",
+                    "trainable": name,
+                    "checkpointing": checkpointing,
+                    "image": f"{train_hw[1]}x{train_hw[0]}",
+                    **r,
+                    "plan_peak_bytes": plan.peak,
+                    "plan_total_bytes": plan.total,
+                }
+            )
+            print(f"train {name} ckpt={checkpointing}: {r['step_s']:.3f} s ({r['loss']})", flush=True)
+    if args.out:
+        Path(args.out).write_text(json.dumps(rows, indent=1))
+    gib = 2**30
+    print(f"\ndevice: {torch.cuda.get_device_name(device) if device.type == 'cuda' else 'cpu'}, {precision}")
+    print(f"{'inference (S=' + str(frames) + ')':<28}{'FPS':>8}{'window s':>10}{'peak GiB':>10}")
+    for r in (r for r in rows if r["kind"] == "inference"):
+        peak = f"{r['peak_bytes'] / gib:.2f}" if r["peak_bytes"] else "n/a"
+        label = r["image"] + (" merged" if r["merging"] else "")
+        print(f"{label:<28}{r['fps']:>8.1f}{r['window_s']:>10.3f}{peak:>10}")
+    print(f"{'training step':<28}{'step s':>8}{'peak GiB':>10}{'plan GiB':>10}  loss")
+    for r in (r for r in rows if r["kind"] == "train"):
+        label = f"{r['trainable']}{' +ckpt' if r['checkpointing'] else ''} {r['image']}"
+        peak = f"{r['peak_bytes'] / gib:.2f}" if r["peak_bytes"] else "n/a"
+        print(f"{label:<28}{r['step_s']:>8.3f}{peak:>10}{r['plan_peak_bytes'] / gib:>10.2f}  {r['loss']}")
+    return rows
+
+
+if __name__ == "__main__":
+    main()

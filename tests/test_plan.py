@@ -1,0 +1,168 @@
+"""Memory plan: hand-checkable counts, and predictions against measured CPU peaks (subprocess RSS)."""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+
+import pytest
+
+from gpa_adapt.backbone import VGGTConfig, build_vggt
+from gpa_adapt.backbone.config import AggregatorConfig, CameraHeadConfig, DinoConfig, DPTHeadConfig
+from gpa_adapt.errors import ConfigError
+from gpa_adapt.plan import block_activation_bytes, plan_memory
+
+HEADS = ["camera_head*", "depth_head*"]
+GLOBAL = ["aggregator.global_blocks.*", *HEADS]
+
+# Forward + backward of one window in a fresh process; prints the peak-RSS (VmHWM) increment over the
+# resident size before the step (a warm-up step at a small size first loads the kernels).
+MEASURE = r"""
+import json, sys
+import torch
+from gpa_adapt.backbone import VGGTConfig, build_vggt
+from gpa_adapt.plan import _matches
+spec = json.loads(sys.argv[1])
+torch.manual_seed(0)
+torch.set_num_threads(1)
+model = build_vggt(VGGTConfig.from_dict(spec["config"])).train()
+for name, p in model.named_parameters():
+    p.requires_grad_(p.requires_grad and _matches(name, spec["trainable"]))
+model.aggregator.gradient_checkpointing = spec["checkpointing"]
+def step(frames, h, w):
+    out = model(torch.rand(1, frames, 3, h, w))
+    (out["depth"].mean() + out["pose_enc"].mean()).backward()
+    for p in model.parameters():
+        p.grad = None
+step(2, 28, 28)
+def status(field):  # VmHWM is this exec's peak; ru_maxrss would inherit the parent's
+    with open("/proc/self/status") as f:
+        return 1024 * int(next(l for l in f if l.startswith(field + ":")).split()[1])
+before = status("VmRSS")
+step(spec["window"], *spec["image_hw"])
+print(json.dumps(status("VmHWM") - before))
+"""
+
+
+def small_config() -> VGGTConfig:
+    """Width 96, 4 alternation steps, camera + depth heads: activations of ~100 MB at 4 x 168x168."""
+    dpt = DPTHeadConfig(
+        dim_in=192, features=32, out_channels=(16, 32, 64, 64), intermediate_layer_idx=(0, 1, 2, 3)
+    )
+    return VGGTConfig(
+        img_size=224,
+        embed_dim=96,
+        aggregator=AggregatorConfig(
+            img_size=224,
+            embed_dim=96,
+            depth=4,
+            num_heads=4,
+            patch_embed=DinoConfig(img_size=224, embed_dim=96, depth=2, num_heads=4),
+        ),
+        camera_head=CameraHeadConfig(dim_in=192, trunk_depth=1, num_heads=4),
+        depth_head=dpt,
+        point_head=None,
+        track_head=None,
+    )
+
+
+def measure_increment(config: VGGTConfig, trainable: list[str], checkpointing: bool, window: int, hw) -> int:
+    spec = {
+        "config": config.to_dict(),
+        "trainable": trainable,
+        "checkpointing": checkpointing,
+        "window": window,
+        "image_hw": list(hw),
+    }
+    env = dict(os.environ, MALLOC_MMAP_THRESHOLD_="65536", OMP_NUM_THREADS="1")
+    result = subprocess.run(
+        [sys.executable, "-c", MEASURE, json.dumps(spec)],
+        capture_output=True,
+        text=True,
+        env=env,
+        timeout=120,
+    )
+    assert result.returncode == 0, result.stderr[-2000:]
+    return int(result.stdout.strip().splitlines()[-1])
+
+
+def _predicted_increment(config, trainable, checkpointing, window, hw) -> int:
+    plan = plan_memory(
+        config, trainable, window=window, image_hw=hw, precision="32-true", checkpointing=checkpointing
+    )
+    return plan.working_set
+
+
+@pytest.mark.parametrize(("trainable", "checkpointing"), [(GLOBAL, False), (HEADS, False)])
+def test_prediction_matches_measured_peak(trainable, checkpointing):
+    config = small_config()
+    measured = measure_increment(config, trainable, checkpointing, 4, (168, 168))
+    predicted = _predicted_increment(config, trainable, checkpointing, 4, (168, 168))
+    assert 0.65 * measured < predicted < 1.35 * measured, (predicted, measured)
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize(("trainable", "checkpointing"), [(GLOBAL, True), (["*"], False), (["*"], True)])
+def test_prediction_matches_measured_peak_more(trainable, checkpointing):
+    config = small_config()
+    measured = measure_increment(config, trainable, checkpointing, 4, (168, 168))
+    predicted = _predicted_increment(config, trainable, checkpointing, 4, (168, 168))
+    assert 0.65 * measured < predicted < 1.35 * measured, (predicted, measured)
+
+
+def test_parameter_gradient_and_optimizer_counts():
+    config = VGGTConfig.preset("tiny").with_heads(["camera", "depth"])
+    model = build_vggt(config)
+    total = sum(p.numel() for p in model.parameters())
+    camera = sum(p.numel() for p in model.camera_head.parameters())
+    plan = plan_memory(config, ["camera_head"], window=2, image_hw=(28, 42), precision="32-true")
+    assert plan.total_parameters == total
+    assert plan.parameters == 4 * total
+    assert plan.trainable_parameters == camera
+    assert plan.gradients == 4 * camera
+    assert plan.optimizer_state == 8 * camera
+    trunk = sum(p.numel() for p in model.camera_head.trunk.parameters())
+    minus = plan_memory(config, ["camera_head"], window=2, image_hw=(28, 42), frozen=["camera_head.trunk"])
+    assert minus.trainable_parameters == camera - trunk
+    sgd = plan_memory(config, ["camera_head"], window=2, image_hw=(28, 42), optimizer="sgd")
+    assert sgd.optimizer_state == 0
+    assert plan.total == plan.parameters + plan.gradients + plan.optimizer_state + plan.activations
+    assert "trainable parameters" in plan.format()
+
+
+def test_frozen_prefix_and_checkpointing_and_precision():
+    config = VGGTConfig.preset("vggt-1b").with_heads(["camera", "depth"])
+    kw = {"window": 10, "image_hw": (154, 518)}
+    heads = plan_memory(config, HEADS, **kw)
+    last = plan_memory(config, ["aggregator.global_blocks.23", *HEADS], **kw)
+    full = plan_memory(config, ["*"], **kw)
+    assert heads.activations < last.activations < full.activations
+    assert not any(k.startswith("aggregator.frame_blocks") for k in heads.breakdown)
+    assert "aggregator.frame_blocks.23" not in last.breakdown  # runs before global block 23
+    ckpt = plan_memory(config, ["*"], checkpointing=True, **kw)
+    assert ckpt.activations < full.activations / 3
+    fp32 = plan_memory(config, ["*"], precision="32-true", **kw)
+    assert full.activations < fp32.activations
+
+
+def test_block_table_by_hand():
+    # fp32, trainable, QK-norm + RoPE: 21 dim-sized tensors per token (hidden = 4 dim) + logsumexp.
+    assert block_activation_bytes(10, 8, 32, 2, qk_norm=True, rope=True, trainable=True, mixed=False) == (
+        10 * 4 * (21 * 8 + 2)
+    )
+    # frozen: x, qkv (3), q, k, out, x2, fc1 out (4) = 12 dim-sized tensors.
+    assert block_activation_bytes(10, 8, 32, 2, qk_norm=True, rope=True, trainable=False, mixed=False) == (
+        10 * 4 * (12 * 8 + 2)
+    )
+
+
+def test_bad_inputs_name_the_value():
+    config = VGGTConfig.preset("tiny")
+    with pytest.raises(ConfigError, match=r"'decoder\.\*'"):
+        plan_memory(config, ["decoder.*"], window=2, image_hw=(28, 28))
+    with pytest.raises(ConfigError, match="precision"):
+        plan_memory(config, HEADS, window=2, image_hw=(28, 28), precision="fp8")
+    with pytest.raises(ConfigError, match="patch size"):
+        plan_memory(config, HEADS, window=2, image_hw=(30, 28))
