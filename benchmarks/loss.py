@@ -2,11 +2,13 @@
 
 Both variants compute the same reconstruction objective (photo·(1-geo) + λ_geo·geo with temporal
 decay, per-pixel min over sources, auto-mask, mean over V, plus smoothness); the script checks
-that their values agree before timing. Time is the median wall time of forward + backward (depth
-and poses require gradients). Memory is the growth of the peak resident set size (VmHWM after
-resetting it, ``ru_maxrss`` where that is impossible) of a fresh subprocess during one forward +
-backward, after inputs are built and the loss has run once on a tiny window (so imports and
-allocator start-up are excluded); it measures CPU memory, not CUDA memory.
+that their values agree before timing. ``batched, 1 chunk`` is the batched loss with
+``pair_chunk=0`` (all pairs in one chunk), to show what the cache-sized chunks of the photometric
+error buy on CPU; its value must equal the chunked one exactly. Time is the median wall time of
+forward + backward (depth and poses require gradients). Memory is the growth of the peak resident
+set size (VmHWM after resetting it, ``ru_maxrss`` where that is impossible) of a fresh subprocess
+during one forward + backward, after inputs are built and the loss has run once on a tiny window
+(so imports and allocator start-up are excluded); it measures CPU memory, not CUDA memory.
 
     python benchmarks/loss.py            # S=10, K=3 anchors, 154x518
     python benchmarks/loss.py --quick    # S=6, 64x208
@@ -31,6 +33,12 @@ from gpa_adapt.losses.aggregation import MinSelect
 from gpa_adapt.losses.smoothness import edge_aware_smoothness
 
 CONFIG = {"terms": {"automask": {"noise": 0.0}}}
+VARIANTS = {"loop": "per-pair loop", "batched": "batched", "unchunked": "batched, 1 chunk"}
+
+
+def make_loss(variant: str) -> GPALoss:
+    """The loss of a variant: ``unchunked`` forces one chunk over all pairs (``pair_chunk=0``)."""
+    return GPALoss.from_config({**CONFIG, "pair_chunk": 0} if variant == "unchunked" else CONFIG)
 
 
 def make_batch(frames: int, height: int, width: int, seed: int = 0) -> dict[str, torch.Tensor]:
@@ -106,13 +114,13 @@ class _PoseCtx:
 def run_variant(variant: str, loss: GPALoss, batch: dict[str, torch.Tensor]) -> torch.Tensor:
     for key in ("depth", "poses"):
         batch[key].grad = None
-    value = loss(batch).total if variant == "batched" else per_pair_loss(loss, batch)
+    value = per_pair_loss(loss, batch) if variant == "loop" else loss(batch).total
     value.backward()
     return value.detach()
 
 
 def time_variant(variant: str, frames: int, height: int, width: int, repeats: int) -> float:
-    loss = GPALoss.from_config(CONFIG)
+    loss = make_loss(variant)
     batch = make_batch(frames, height, width)
     run_variant(variant, loss, batch)  # warm-up
     times = []
@@ -137,7 +145,7 @@ def child_memory(variant: str, frames: int, height: int, width: int) -> float:
     On Linux the peak (VmHWM) is first reset to the current RSS through ``/proc/self/clear_refs``,
     so import-time transients do not hide the loss's own peak; elsewhere ``ru_maxrss`` is used.
     """
-    loss = GPALoss.from_config(CONFIG)
+    loss = make_loss(variant)
     run_variant(variant, loss, make_batch(frames, 16, 32))
     batch = make_batch(frames, height, width)
     try:
@@ -173,7 +181,7 @@ def main(argv: list[str] | None = None) -> list[dict[str, Any]]:
     parser.add_argument("--quick", action="store_true", help="S=6 at 64x208")
     parser.add_argument("--repeats", type=int, default=3)
     parser.add_argument("--threads", type=int, default=0, help="torch intra-op threads (0: torch default)")
-    parser.add_argument("--child", choices=["batched", "loop"], help=argparse.SUPPRESS)
+    parser.add_argument("--child", choices=sorted(VARIANTS), help=argparse.SUPPRESS)
     parser.add_argument("--frames", type=int, default=None, help=argparse.SUPPRESS)
     parser.add_argument("--size", type=int, nargs=2, default=None, help=argparse.SUPPRESS)
     args = parser.parse_args(argv)
@@ -191,14 +199,16 @@ def main(argv: list[str] | None = None) -> list[dict[str, Any]]:
     batched_value = loss(check).total.item()
     loop_value = per_pair_loss(loss, check).item()
     assert abs(batched_value - loop_value) <= 1e-5 * abs(loop_value), (batched_value, loop_value)
+    unchunked_value = make_loss("unchunked")(check).total.item()
+    assert unchunked_value == batched_value, (unchunked_value, batched_value)
 
     pairs = loss.pairs(frames).num_pairs
     rows = []
-    for variant in ("loop", "batched"):
+    for variant in VARIANTS:
         seconds = time_variant(variant, frames, height, width, args.repeats)
         rows.append(
             {
-                "variant": "per-pair loop" if variant == "loop" else "batched",
+                "variant": VARIANTS[variant],
                 "S": frames,
                 "pairs": pairs,
                 "size": f"{height}x{width}",
@@ -212,10 +222,10 @@ def main(argv: list[str] | None = None) -> list[dict[str, Any]]:
         row["speedup_vs_loop"] = baseline / row["fwd_bwd_ms"]
     print(f"values agree: batched {batched_value:.6f} vs loop {loop_value:.6f}")
     header = ("variant", "S", "pairs", "size", "fwd+bwd ms", "speedup", "peak RSS +MiB")
-    print(f"{header[0]:<14} " + " ".join(f"{h:>{w}}" for h, w in zip(header[1:], (3, 5, 8, 11, 8, 14))))
+    print(f"{header[0]:<16} " + " ".join(f"{h:>{w}}" for h, w in zip(header[1:], (3, 5, 8, 11, 8, 14))))
     for row in rows:
         print(
-            f"{row['variant']:<14} {row['S']:>3} {row['pairs']:>5} {row['size']:>8} "
+            f"{row['variant']:<16} {row['S']:>3} {row['pairs']:>5} {row['size']:>8} "
             f"{row['fwd_bwd_ms']:>11.1f} {row['speedup_vs_loop']:>7.2f}x {row['peak_rss_delta_mib']:>14.1f}"
         )
     return rows

@@ -2,8 +2,8 @@
 
 For a pair (target t, source s) every target pixel ``p`` with depth ``D_t(p)`` is lifted to 3-D,
 moved into the source camera with ``T_t→s = inv(P_s) @ P_t`` and projected with ``K_s``. The source
-image and the source depth are sampled there with a single bilinear ``grid_sample`` call for all
-pairs of all windows (the image and depth channels travel together), which gives
+image and the source depth are sampled there with bilinear ``grid_sample`` (one call for the images,
+one for the depths, each covering all pairs of all windows), which gives
 
 * ``warped``: the synthesised target view ``I_{s→t}``;
 * ``sampled_depth``: ``D_s'``, the source depth map interpolated at the projection (SC-Depth's
@@ -24,6 +24,7 @@ Convention:
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass
 
 import torch
@@ -33,7 +34,7 @@ from torch import Tensor
 from gpa_adapt.geometry.camera import pixel_grid, pixels_to_grid
 from gpa_adapt.geometry.se3 import relative_pose
 
-__all__ = ["WarpResult", "inverse_warp", "inverse_warp_window"]
+__all__ = ["ConcatenatedWarp", "WarpResult", "inverse_warp", "inverse_warp_pairs", "inverse_warp_window"]
 
 
 @dataclass(frozen=True)
@@ -55,6 +56,31 @@ class WarpResult:
     grid: Tensor
 
 
+class ConcatenatedWarp(WarpResult):
+    """Warps of consecutive pair chunks ``(B, P_i, ...)`` seen as one :class:`WarpResult` ``(B, P)``.
+
+    Each field is concatenated along the pair dimension on first access only, so a loss that
+    computed its per-pair maps chunk by chunk does not copy the large ``warped`` / ``grid`` tensors
+    unless some later term reads them.
+    """
+
+    def __init__(self, warps: Sequence[WarpResult]) -> None:
+        object.__setattr__(self, "_parts", tuple(warps))
+        object.__setattr__(self, "_joined", {})
+
+    def _join(self, name: str) -> Tensor:
+        joined = self.__dict__["_joined"]
+        if name not in joined:
+            joined[name] = torch.cat([getattr(w, name) for w in self.__dict__["_parts"]], dim=1)
+        return joined[name]
+
+    warped = property(lambda self: self._join("warped"))  # type: ignore[assignment]
+    valid = property(lambda self: self._join("valid"))  # type: ignore[assignment]
+    computed_depth = property(lambda self: self._join("computed_depth"))  # type: ignore[assignment]
+    sampled_depth = property(lambda self: self._join("sampled_depth"))  # type: ignore[assignment]
+    grid = property(lambda self: self._join("grid"))  # type: ignore[assignment]
+
+
 def inverse_warp(
     source_image: Tensor,
     source_depth: Tensor,
@@ -65,7 +91,7 @@ def inverse_warp(
     *,
     min_depth: float = 1e-3,
 ) -> WarpResult:
-    """Warp ``N`` source frames into their targets with one ``grid_sample``.
+    """Warp ``N`` source frames into their targets, all pairs in one batched ``grid_sample``.
 
     Args:
         source_image: ``(N, C, H, W)`` source images.
@@ -96,9 +122,11 @@ def inverse_warp(
     uv = (cam[:, :2] / safe_z[:, None]).transpose(1, 2)  # (N, HW, 2)
     grid = pixels_to_grid(uv, height, width).reshape(n, height, width, 2)
 
-    stacked = torch.cat([source_image, source_depth[:, None]], dim=1)
-    sampled = F.grid_sample(stacked, grid, mode="bilinear", padding_mode="border", align_corners=False)
-    warped, sampled_depth = sampled[:, :-1], sampled[:, -1]
+    # Two calls rather than one on the stacked channels: the image usually needs no gradient, and
+    # grid_sample's backward then skips the (scatter-heavy) input gradient for its three channels.
+    sample = dict(mode="bilinear", padding_mode="border", align_corners=False)
+    warped = F.grid_sample(source_image, grid, **sample)
+    sampled_depth = F.grid_sample(source_depth[:, None], grid, **sample)[:, 0]
 
     u, v = uv[..., 0], uv[..., 1]
     inside = (u >= 0) & (u <= width - 1) & (v >= 0) & (v <= height - 1)
@@ -137,16 +165,33 @@ def inverse_warp_window(
     Returns:
         :class:`WarpResult` with leading dimensions ``(B, P)``.
     """
+    T = relative_pose(poses, target_idx, source_idx)  # (B, P, 4, 4)
+    return inverse_warp_pairs(images, depth, T, intrinsics, target_idx, source_idx, min_depth=min_depth)
+
+
+def inverse_warp_pairs(
+    images: Tensor,
+    depth: Tensor,
+    target_to_source: Tensor,
+    intrinsics: Tensor,
+    target_idx: Tensor,
+    source_idx: Tensor,
+    *,
+    min_depth: float = 1e-3,
+) -> WarpResult:
+    """:func:`inverse_warp_window` with the relative poses given, ``(B, P, 4, 4)`` ``T_t→s``.
+
+    Lets a caller compute the relative poses of all pairs once and warp them in chunks of pairs.
+    """
     batch, frames, channels, height, width = images.shape
     pairs = target_idx.numel()
     if intrinsics.dim() == 3:
         intrinsics = intrinsics[:, None].expand(batch, frames, 3, 3)
-    T = relative_pose(poses, target_idx, source_idx)  # (B, P, 4, 4)
     result = inverse_warp(
         images[:, source_idx].reshape(batch * pairs, channels, height, width),
         depth[:, source_idx].reshape(batch * pairs, height, width),
         depth[:, target_idx].reshape(batch * pairs, height, width),
-        T.reshape(batch * pairs, 4, 4),
+        target_to_source.reshape(batch * pairs, 4, 4),
         intrinsics[:, target_idx].reshape(batch * pairs, 3, 3),
         intrinsics[:, source_idx].reshape(batch * pairs, 3, 3),
         min_depth=min_depth,

@@ -18,6 +18,7 @@ term ``λ_k · value_k`` (smoothness, pose auxiliaries, custom terms).
 from __future__ import annotations
 
 import copy
+import dataclasses
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from typing import Any
@@ -26,15 +27,17 @@ import torch
 from torch import Tensor, nn
 
 from gpa_adapt.errors import ConfigError
-from gpa_adapt.geometry.warp import inverse_warp_window
+from gpa_adapt.geometry.se3 import relative_pose
+from gpa_adapt.geometry.warp import ConcatenatedWarp, WarpResult, inverse_warp_pairs
 from gpa_adapt.losses.confidence import ConfidenceTerm
-from gpa_adapt.losses.context import LossContext, as_loss_batch
+from gpa_adapt.losses.context import LossBatch, LossContext, as_loss_batch
+from gpa_adapt.losses.photometric import FrameStats
 from gpa_adapt.losses.registry import build_loss_term, get_loss_term
 from gpa_adapt.sampling import PairSet, sample_pairs
 
 __all__ = ["GPALoss", "LossOutput", "default_loss_config"]
 
-_TOP_LEVEL_KEYS = ("terms", "sampling", "aggregation", "min_depth")
+_TOP_LEVEL_KEYS = ("terms", "sampling", "aggregation", "min_depth", "pair_chunk")
 _SAMPLING_KEYS = ("mode", "num_anchors", "lambda_rev", "max_sources", "anchors")
 
 
@@ -67,6 +70,7 @@ def default_loss_config() -> dict[str, Any]:
         "sampling": {"mode": "bidirectional", "num_anchors": 3, "lambda_rev": 1.0, "max_sources": None},
         "aggregation": {"name": "min_select", "mode": "min", "tau": 0.02},
         "min_depth": 1e-3,
+        "pair_chunk": None,
     }
 
 
@@ -159,6 +163,9 @@ class GPALoss(nn.Module):
             ``num_anchors``, ``lambda_rev``, ``max_sources``, ``anchors``).
         aggregation: ``{name: min_select, mode: min|mean|softmin, tau}``.
         min_depth: depths at or below it are invalid in the warps.
+        pair_chunk: pairs per batched chunk of the photometric errors (None: sized to the CPU
+            cache, one chunk on accelerators; 0: always one chunk). A speed / memory knob only:
+            the result does not depend on it.
 
     Example:
         >>> loss = GPALoss.from_config({"aggregation": {"mode": "mean"}})  # doctest: +SKIP
@@ -173,6 +180,7 @@ class GPALoss(nn.Module):
         sampling: Mapping[str, Any] | None = None,
         aggregation: Mapping[str, Any] | None = None,
         min_depth: float = 1e-3,
+        pair_chunk: int | None = None,
     ) -> None:
         super().__init__()
         defaults = default_loss_config()
@@ -182,6 +190,11 @@ class GPALoss(nn.Module):
         _validate_sampling(sampling)
         self.sampling = sampling
         self.min_depth = float(min_depth)
+        if pair_chunk is not None and (
+            isinstance(pair_chunk, bool) or not isinstance(pair_chunk, int) or pair_chunk < 0
+        ):
+            raise ConfigError(f"loss.pair_chunk must be a non-negative integer or null, got {pair_chunk!r}")
+        self.pair_chunk = pair_chunk
 
         aggregation_name = aggregation.pop("name", "min_select")
         if get_loss_term(aggregation_name).kind != "aggregation":
@@ -224,7 +237,7 @@ class GPALoss(nn.Module):
 
         ``cfg`` may be None (the paper's objective), a list of ``{name, weight, **options}`` (exactly
         these terms, default sampling and aggregation) or a mapping ``{terms, sampling,
-        aggregation, min_depth}``. The mapping form is merged over :func:`default_loss_config` (so
+        aggregation, min_depth, pair_chunk}``. The mapping form is merged over :func:`default_loss_config` (so
         ``{"aggregation": {"mode": "mean"}}`` is the full objective with mean aggregation), except
         that a ``terms`` *list* inside it replaces the default terms. omegaconf containers work.
         """
@@ -250,6 +263,7 @@ class GPALoss(nn.Module):
             sampling=merged["sampling"],
             aggregation=merged["aggregation"],
             min_depth=merged["min_depth"],
+            pair_chunk=merged["pair_chunk"],
         )
 
     def pairs(self, num_frames: int, device: torch.device | str = "cpu") -> PairSet:
@@ -279,18 +293,14 @@ class GPALoss(nn.Module):
         data = as_loss_batch(batch)
         b, s, h, w = data.shape
         pairs = self.pairs(s, data.images.device)
-        warp = inverse_warp_window(
-            data.images, data.depth, data.poses, data.intrinsics, pairs.target_idx, pairs.source_idx,
-            min_depth=self.min_depth,
-        )  # fmt: skip
-        ctx = LossContext(data, pairs, warp, ssim_weight=self.ssim_weight, aggregate_fn=self.aggregator)
         parts: dict[str, Tensor] = {}
+        ctx, cost = self._per_pair_stage(data, pairs, parts)
+        warp = ctx.warp
         zero = data.images.new_zeros(())
         total = zero
         parts["warp_valid_fraction"] = warp.valid.float().mean()
         parts["num_pairs"] = zero + pairs.num_pairs
 
-        cost = self._pixel_cost(ctx, parts)
         if cost is not None:
             recon_total, maps = self._reconstruction(ctx, cost, parts)
             total = total + recon_total
@@ -317,11 +327,76 @@ class GPALoss(nn.Module):
         parts["total"] = total
         return LossOutput(total=total, parts={k: v.detach() for k, v in parts.items()}, maps=maps)
 
-    def _pixel_cost(self, ctx: LossContext, parts: dict[str, Tensor]) -> Tensor | None:
-        """``Σ_k λ_k map_k`` over the pixel terms, ``(B, P, H, W)`` (None without pixel terms)."""
+    def _pair_step(self, data: LossBatch, num_pairs: int) -> int:
+        """Pairs per chunk of the per-pair stage: ``pair_chunk``, or on CPU about 8 MiB of warped
+        image per chunk (measured best at 154x518; one chunk on accelerators or with
+        ``pair_chunk=0``)."""
+        if self.pair_chunk is not None:
+            return self.pair_chunk or num_pairs
+        if data.images.device.type != "cpu":
+            return num_pairs
+        per_pair = data.images[:, 0].numel() * data.images.element_size()
+        return max(1, (8 << 20) // max(per_pair, 1))
+
+    def _context(
+        self, data: LossBatch, pairs: PairSet, warp: WarpResult, frame_stats: FrameStats | None = None
+    ) -> LossContext:
+        return LossContext(
+            data,
+            pairs,
+            warp,
+            ssim_weight=self.ssim_weight,
+            aggregate_fn=self.aggregator,
+            pair_chunk=0 if self.pair_chunk == 0 else None,
+            frame_stats=frame_stats,
+        )
+
+    def _per_pair_stage(
+        self, data: LossBatch, pairs: PairSet, parts: dict[str, Tensor]
+    ) -> tuple[LossContext, Tensor | None]:
+        """Warps and pixel terms of all pairs, in chunks of pairs, and the full context.
+
+        Every op is batched over the pairs of a chunk; on CPU the chunks are sized so that a chunk's
+        intermediates (and their backward) stay in cache, which is much faster than streaming
+        ``(B, P, 3, H, W)`` tensors through memory. Pixel terms map each pair on its own, so the
+        per-pair values, hence every result, do not depend on the chunking.
+        """
+        poses_rel = relative_pose(data.poses, pairs.target_idx, pairs.source_idx)
+        step = self._pair_step(data, pairs.num_pairs)
+        stats = FrameStats(data.images.reshape(-1, *data.images.shape[2:])) if self.ssim_weight else None
+        chunks = []
+        for start in range(0, pairs.num_pairs, step):
+            sub = slice(start, min(start + step, pairs.num_pairs))
+            subset = dataclasses.replace(
+                pairs,
+                target_idx=pairs.target_idx[sub],
+                source_idx=pairs.source_idx[sub],
+                reverse=pairs.reverse[sub],
+            )
+            warp = inverse_warp_pairs(
+                data.images, data.depth, poses_rel[:, sub], data.intrinsics, subset.target_idx,
+                subset.source_idx, min_depth=self.min_depth,
+            )  # fmt: skip
+            chunk_ctx = self._context(data, subset, warp, stats)
+            chunks.append((chunk_ctx, self._pixel_maps(chunk_ctx)))
+        if len(chunks) == 1:
+            ctx, maps = chunks[0]
+            ctx.pairs = pairs
+        else:
+            ctx = self._context(data, pairs, ConcatenatedWarp([c.warp for c, _ in chunks]), stats)
+            for name in ("photo_error", "geo_diff"):  # shared maps the chunks already built
+                if all(name in c.__dict__ for c, _ in chunks):
+                    ctx.__dict__[name] = torch.cat([c.__dict__[name] for c, _ in chunks], dim=1)
+            maps = [
+                (name, weight, torch.cat([m[i][2] for _, m in chunks], dim=1))
+                for i, (name, weight, _) in enumerate(chunks[0][1])
+            ]
+        return ctx, self._pixel_cost(ctx, maps, parts)
+
+    def _pixel_maps(self, ctx: LossContext) -> list[tuple[str, float, Tensor]]:
+        """``(name, weight, map)`` of every pixel term, maps ``(B, P, H, W)``."""
         valid_pairs = ctx.valid
-        pair_count = valid_pairs.sum().clamp(min=1)
-        cost = None
+        maps = []
         for name, term, weight in self._of_kind("pixel"):
             value = term(ctx)
             if not isinstance(value, Tensor) or value.shape != valid_pairs.shape:
@@ -329,8 +404,21 @@ class GPALoss(nn.Module):
                     f"loss term {name!r} (kind 'pixel') must return a (B, P, H, W) = "
                     f"{tuple(valid_pairs.shape)} tensor, got {getattr(value, 'shape', type(value).__name__)}"
                 )
+            maps.append((name, weight, value))
+        return maps
+
+    @staticmethod
+    def _pixel_cost(
+        ctx: LossContext, maps: list[tuple[str, float, Tensor]], parts: dict[str, Tensor]
+    ) -> Tensor | None:
+        """``Σ_k λ_k map_k`` over the pixel terms, ``(B, P, H, W)`` (None without pixel terms)."""
+        valid_pairs = ctx.valid
+        pair_count = valid_pairs.sum().clamp(min=1)
+        cost = None
+        for name, weight, value in maps:
             parts[name] = value.detach().masked_fill(~valid_pairs, 0.0).sum() / pair_count
-            cost = weight * value if cost is None else cost + weight * value
+            weighted = value if weight == 1.0 else weight * value  # 1 · x is x: skip a full-size op
+            cost = weighted if cost is None else cost + weighted
         return cost
 
     def _reconstruction(

@@ -17,7 +17,7 @@ from torch import Tensor
 
 from gpa_adapt.errors import DataError
 from gpa_adapt.geometry.warp import WarpResult
-from gpa_adapt.losses.photometric import photometric_error
+from gpa_adapt.losses.photometric import FrameStats, photometric_error
 from gpa_adapt.sampling import PairSet
 
 __all__ = ["Aggregated", "LossBatch", "LossContext", "as_loss_batch"]
@@ -141,6 +141,8 @@ class LossContext:
         pairs: the :class:`~gpa_adapt.sampling.PairSet` of this window length.
         warp: the :class:`~gpa_adapt.geometry.WarpResult` of all pairs.
         ssim_weight: SSIM share of the photometric error (the ``photo`` term's option).
+        pair_chunk: pairs per batched chunk of the photometric error (None: sized to the CPU
+            cache, no chunking on accelerators; 0: one chunk). Results do not depend on it.
         target_valid: ``(B, T, H, W)`` the valid set V after masking; set by the loss before the
             ``confidence`` and ``scalar`` terms run (None before).
         confidence: ``(B, T, H, W)`` the confidence applied to the reconstruction cost, or None.
@@ -155,12 +157,16 @@ class LossContext:
         *,
         ssim_weight: float = 0.85,
         aggregate_fn: Callable[[Tensor, Tensor], Aggregated] | None = None,
+        pair_chunk: int | None = None,
+        frame_stats: FrameStats | None = None,
     ) -> None:
         self.batch = batch
         self.pairs = pairs
         self.warp = warp
         self.ssim_weight = ssim_weight
         self._aggregate_fn = aggregate_fn
+        self.pair_chunk = pair_chunk
+        self._frame_stats = frame_stats
         self.target_valid: Tensor | None = None
         self.confidence: Tensor | None = None
         self.cache: dict[str, Any] = {}
@@ -202,21 +208,57 @@ class LossContext:
 
     def photometric(self, a: Tensor, b: Tensor) -> Tensor:
         """Per-pixel photometric error ``(..., H, W)`` of images ``(..., 3, H, W)``."""
-        return photometric_error(a, b, ssim_weight=self.ssim_weight)
+        return photometric_error(a, b, ssim_weight=self.ssim_weight, chunk_size=self.pair_chunk)
+
+    def _frame_rows(self, frame_idx: Tensor) -> Tensor:
+        """``(B, len(frame_idx))`` row indices into the ``(B * S)`` flattened frames."""
+        b, s = self.batch.images.shape[:2]
+        offsets = torch.arange(b, device=frame_idx.device)[:, None] * s
+        return offsets + frame_idx[None]
+
+    @property
+    def frame_stats(self) -> FrameStats:
+        """SSIM statistics of the ``(B * S)`` frames, computed once and shared (also with chunks)."""
+        if self._frame_stats is None:
+            self._frame_stats = FrameStats(self.batch.images.reshape(-1, *self.batch.images.shape[2:]))
+        return self._frame_stats
 
     @cached_property
     def photo_error(self) -> Tensor:
-        """``(B, P, H, W)`` photometric error between target and warped source (unmasked)."""
-        return self.photometric(self.target_images, self.warp.warped)
+        """``(B, P, H, W)`` photometric error between target and warped source (unmasked).
+
+        The target images are read by index (no per-pair copies), and their SSIM statistics are
+        computed once per frame.
+        """
+        images = self.batch.images
+        return photometric_error(
+            images.reshape(-1, *images.shape[2:]),
+            self.warp.warped,
+            ssim_weight=self.ssim_weight,
+            a_index=self._frame_rows(self.pairs.target_idx),
+            chunk_size=self.pair_chunk,
+            a_stats=self.frame_stats if self.ssim_weight else None,
+        )
 
     @cached_property
     def identity_error(self) -> Tensor:
         """``(B, P, H, W)`` photometric error between target and *unwarped* source (auto-mask).
 
-        Computed without autograd: it is a reference level, never a training signal.
+        Computed without autograd: it is a reference level, never a training signal. Both images
+        are read by index, so each frame's SSIM statistics are computed once.
         """
+        frames = self.batch.images.reshape(-1, *self.batch.images.shape[2:])
         with torch.no_grad():
-            return self.photometric(self.target_images, self.source_images)
+            return photometric_error(
+                frames,
+                frames,
+                ssim_weight=self.ssim_weight,
+                a_index=self._frame_rows(self.pairs.target_idx),
+                b_index=self._frame_rows(self.pairs.source_idx),
+                chunk_size=self.pair_chunk,
+                a_stats=self.frame_stats if self.ssim_weight else None,
+                b_stats=self.frame_stats if self.ssim_weight else None,
+            )
 
     @cached_property
     def geo_diff(self) -> Tensor:
@@ -232,11 +274,20 @@ class LossContext:
         """Reduce a per-pair map ``(B, P, H, W)`` over each target's sources (configured mode)."""
         if self._aggregate_fn is None:
             raise RuntimeError("this LossContext was built without an aggregation function")
-        if valid is None:
-            valid = torch.ones_like(cost, dtype=torch.bool)
         grouped_cost = self.pairs.group(cost)
-        grouped_valid = self.pairs.group(valid) & self.pairs.group_mask[None, :, :, None, None]
+        grouped_valid = self._grouped_valid(valid, grouped_cost.shape)
         value, any_valid, column = self._aggregate_fn(grouped_cost, grouped_valid)
         flat = torch.arange(self.pairs.targets.numel(), device=column.device)[None, :, None, None]
         winner = self.pairs.group_pairs.reshape(-1)[flat * self.pairs.group_pairs.shape[1] + column]
         return Aggregated(value=value, valid=any_valid, winner=winner)
+
+    def _grouped_valid(self, valid: Tensor | None, shape: torch.Size) -> Tensor:
+        """``(B, T, M, H, W)`` grouped validity; the warp's is built once, None needs no gather."""
+        padding = self.pairs.group_mask[None, :, :, None, None]
+        if valid is None:
+            return padding.expand(shape)
+        if valid is self.warp.valid:
+            if "grouped_warp_valid" not in self.cache:
+                self.cache["grouped_warp_valid"] = self.pairs.group(valid) & padding
+            return self.cache["grouped_warp_valid"]
+        return self.pairs.group(valid) & padding
