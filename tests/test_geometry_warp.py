@@ -111,3 +111,21 @@ def test_warp_is_differentiable_in_depth_and_pose() -> None:
         return out.warped.sum() + out.computed_depth.sum()
 
     assert torch.autograd.gradcheck(f, (depth.requires_grad_(), xi))
+
+
+def test_non_finite_projection_is_invalid_and_backward_stays_finite() -> None:
+    """An infinite focal length (VGGT FoV 0) must not crash grid_sample or poison the gradient."""
+    from gpa_adapt.geometry.warp import inverse_warp
+
+    torch.manual_seed(0)
+    image = torch.rand(2, 3, 6, 8, requires_grad=True)
+    depth = torch.full((2, 6, 8), 2.0)
+    K = torch.tensor([[4.0, 0, 3.5], [0, 4.0, 2.5], [0, 0, 1]]).expand(2, 3, 3).clone()
+    K[1, 0, 0] = float("inf")
+    T = torch.eye(4).expand(2, 4, 4).clone()
+    T[:, 0, 3] = 0.1
+    out = inverse_warp(image, depth, depth, T, K)
+    assert not out.valid[1].any()
+    assert out.valid[0].any()
+    (out.warped.sum() + out.sampled_depth.sum()).backward()
+    assert torch.isfinite(image.grad).all()

@@ -121,6 +121,9 @@ def inverse_warp(
     safe_z = torch.where(z_s > min_depth, z_s, torch.full_like(z_s, min_depth))
     uv = (cam[:, :2] / safe_z[:, None]).transpose(1, 2)  # (N, HW, 2)
     grid = pixels_to_grid(uv, height, width).reshape(n, height, width, 2)
+    # Points far outside (or non-finite, e.g. from a focal length gone to infinity) are invalid anyway;
+    # bounding them keeps grid_sample's backward finite (it crashes on inf/NaN coordinates on CPU).
+    grid = torch.nan_to_num(grid, nan=-2.0, posinf=2.0, neginf=-2.0).clamp(-2.0, 2.0)
 
     # Two calls rather than one on the stacked channels: the image usually needs no gradient, and
     # grid_sample's backward then skips the (scatter-heavy) input gradient for its three channels.
