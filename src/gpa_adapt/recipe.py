@@ -1,0 +1,379 @@
+"""Recipes: omegaconf YAML files with inheritance, dot-list overrides and a validated schema.
+
+A recipe is a YAML mapping. ``defaults: [base, kitti]`` names parent recipes, looked up next to the
+file first and then in the packaged ``gpa_adapt/recipes`` folder; parents are merged in order, then
+the file itself, then command-line overrides (``trainer.max_steps=200``). Every key is checked
+against :class:`Recipe` (and ``trainer:`` against ``lightning.Trainer``'s signature, ``data:``
+against :class:`gpa_adapt.data.VideoWindowDataModule`'s, ``loss:`` by :class:`gpa_adapt.losses.GPALoss`);
+an unknown key is a :class:`~gpa_adapt.errors.ConfigError` that names it and the closest valid key.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import difflib
+import inspect
+from collections.abc import Callable, Iterable, Sequence
+from dataclasses import dataclass, field
+from importlib import resources
+from pathlib import Path
+from typing import Any
+
+import yaml
+from omegaconf import DictConfig, ListConfig, OmegaConf
+from omegaconf.errors import OmegaConfBaseException
+
+from gpa_adapt.errors import ConfigError
+
+__all__ = [
+    "INIT_MODES",
+    "BackboneSection",
+    "EvalSection",
+    "FreezeSection",
+    "HeadsSection",
+    "OptimSection",
+    "ParamGroupSection",
+    "Recipe",
+    "list_recipes",
+    "load_recipe",
+    "recipe_path",
+    "recipe_to_yaml",
+]
+
+#: Table II of the paper as re-initialisation choices: module-name globs drawn fresh before training.
+INIT_MODES: dict[str, tuple[str, ...]] = {
+    "full": (),
+    "heads": ("camera_head", "depth_head"),
+    "attention": ("aggregator.frame_blocks", "aggregator.global_blocks"),
+    "dino": (
+        "aggregator.frame_blocks",
+        "aggregator.global_blocks",
+        "aggregator.camera_token",
+        "aggregator.register_token",
+        "camera_head",
+        "depth_head",
+    ),
+}
+
+
+@dataclass
+class BackboneSection:
+    """Where the network comes from and which parts start fresh.
+
+    ``source``: a checkpoint path (safetensors or ``.pt`` state dict), ``"demo"`` (the packaged tiny
+    checkpoint pre-trained on clear synthetic streets) or ``"preset:<name>"`` (random weights of a
+    :meth:`VGGTConfig.preset`). ``init``: one of :data:`INIT_MODES` (``heads`` = the paper's best,
+    "w/o Heads"); ``reinit`` replaces the mode's globs when given.
+    """
+
+    source: str = "demo"
+    init: str = "heads"
+    reinit: list[str] | None = None
+    strict: bool = True
+
+
+@dataclass
+class HeadsSection:
+    """How the camera/depth outputs are read (``mode: gpa`` or VGGT's own ``mode: vggt``).
+
+    ``min_depth``/``max_depth`` bound the Monodepth2 inverse-depth mapping (metres);
+    ``focal_range`` bounds the predicted focal lengths to ``f_data * (1 ± range)`` (log-symmetric);
+    ``principal_range`` bounds the principal point to ``c_data ± range * (W, H)``;
+    ``init_fov_deg`` is the horizontal field of view a fresh camera head starts at.
+    """
+
+    mode: str = "gpa"
+    min_depth: float = 0.1
+    max_depth: float = 100.0
+    focal_range: float = 0.25
+    principal_range: float = 0.05
+    init_fov_deg: float = 60.0
+
+
+@dataclass
+class FreezeSection:
+    """Trainable set: parameter-name globs in ``train`` minus those in ``freeze``.
+
+    A glob matches a parameter name or any module above it (``camera_head`` covers
+    ``camera_head.*``). Every glob must match something.
+    """
+
+    train: list[str] = field(
+        default_factory=lambda: [
+            "aggregator.frame_blocks.*",
+            "aggregator.global_blocks.*",
+            "camera_head",
+            "depth_head",
+        ]
+    )
+    freeze: list[str] = field(default_factory=list)
+
+
+@dataclass
+class ParamGroupSection:
+    """An optimizer group: the trainable parameters matched by ``params`` get ``lr_scale * optim.lr``."""
+
+    params: list[str] = field(default_factory=list)
+    lr_scale: float = 1.0
+    weight_decay: float | None = None
+
+
+@dataclass
+class OptimSection:
+    """AdamW with linear warm-up then cosine decay to ``min_lr_ratio * lr`` at ``trainer.max_steps``."""
+
+    lr: float = 1e-4
+    weight_decay: float = 0.01
+    betas: list[float] = field(default_factory=lambda: [0.9, 0.999])
+    eps: float = 1e-8
+    warmup_steps: int = 0
+    min_lr_ratio: float = 0.01
+    groups: list[ParamGroupSection] = field(default_factory=list)
+    activation_checkpointing: bool = False
+
+
+@dataclass
+class EvalSection:
+    """Target sequences with ground truth, evaluated before and after adaptation (``fit``)."""
+
+    sequences: list[str] = field(default_factory=list)
+    window: int = 10
+    overlap: int = 1
+    align: str = "sim3"
+    resize: list[int] | None = None
+    before: bool = True
+    plot: bool = True
+
+
+@dataclass
+class Recipe:
+    """A whole run. ``loss``, ``data`` and ``trainer`` are checked by the components they configure."""
+
+    seed: int = 0
+    backbone: BackboneSection = field(default_factory=BackboneSection)
+    heads: HeadsSection = field(default_factory=HeadsSection)
+    freeze: FreezeSection = field(default_factory=FreezeSection)
+    optim: OptimSection = field(default_factory=OptimSection)
+    loss: dict[str, Any] = field(default_factory=dict)
+    data: dict[str, Any] = field(default_factory=dict)
+    eval: EvalSection = field(default_factory=EvalSection)
+    trainer: dict[str, Any] = field(default_factory=dict)
+
+
+def _packaged_dir() -> Path:
+    return Path(str(resources.files("gpa_adapt") / "recipes"))
+
+
+def list_recipes() -> list[str]:
+    """Names of the packaged recipes (``ablations/<name>`` for the ablation set)."""
+    root = _packaged_dir()
+    return sorted(p.relative_to(root).with_suffix("").as_posix() for p in root.rglob("*.yaml"))
+
+
+def recipe_path(name_or_path: str | Path, near: Path | None = None) -> Path:
+    """Resolve a recipe name (``boreas``, ``ablations/no_automask``) or a path to a YAML file."""
+    text = str(name_or_path)
+    candidate = Path(text).expanduser()
+    if candidate.suffix in (".yaml", ".yml") and candidate.is_file():
+        return candidate
+    names = [text] if text.endswith((".yaml", ".yml")) else [f"{text}.yaml", f"{text}.yml"]
+    folders = ([near] if near is not None else []) + [_packaged_dir()]
+    for folder in folders:
+        for name in names:
+            path = folder / name
+            if path.is_file():
+                return path
+    close = difflib.get_close_matches(text, list_recipes(), n=1)
+    hint = f"; did you mean {close[0]!r}?" if close else f"; packaged recipes: {', '.join(list_recipes())}"
+    raise ConfigError(f"recipe {text!r} not found as a file or in {[str(f) for f in folders]}{hint}")
+
+
+def _read_yaml(path: Path) -> DictConfig:
+    try:
+        cfg = OmegaConf.load(path)
+    except (OSError, OmegaConfBaseException, ValueError, yaml.YAMLError) as err:
+        reason = " ".join(str(err).split())
+        raise ConfigError(f"cannot read recipe {path}: {reason}") from None
+    if not isinstance(cfg, DictConfig):
+        raise ConfigError(f"recipe {path} must be a YAML mapping, got {type(cfg).__name__}")
+    return cfg
+
+
+def _compose(path: Path, chain: tuple[Path, ...] = ()) -> DictConfig:
+    """The file merged over its ``defaults`` parents (depth first, in order)."""
+    path = path.resolve()
+    if path in chain:
+        loop = " -> ".join(str(p) for p in (*chain, path))
+        raise ConfigError(f"recipe inheritance loop: {loop}")
+    cfg = _read_yaml(path)
+    parents = cfg.pop("defaults", [])
+    if isinstance(parents, str):
+        parents = [parents]
+    if not isinstance(parents, ListConfig | list):
+        raise ConfigError(f"{path}: 'defaults' must be a list of recipe names, got {parents!r}")
+    merged = OmegaConf.create({})
+    for parent in parents:
+        merged = OmegaConf.merge(merged, _compose(recipe_path(str(parent), near=path.parent), (*chain, path)))
+    return OmegaConf.merge(merged, cfg)
+
+
+def _suggest(key: str, valid: Iterable[str]) -> str:
+    close = difflib.get_close_matches(key, list(valid), n=1, cutoff=0.5)
+    return f"; did you mean {close[0]!r}?" if close else f"; valid keys: {', '.join(sorted(valid))}"
+
+
+def _check_keys(data: Any, schema: type, where: str) -> None:
+    """Raise on keys of ``data`` that are not fields of the dataclass ``schema`` (recursively)."""
+    if not isinstance(data, dict):
+        if data is None:
+            return
+        raise ConfigError(f"recipe key {where or '<root>'} must be a mapping, got {data!r}")
+    fields = {f.name: f for f in dataclasses.fields(schema)}
+    for key, value in data.items():
+        path = f"{where}.{key}" if where else str(key)
+        if key not in fields:
+            raise ConfigError(f"unknown recipe key {path!r}{_suggest(str(key), fields)}")
+        sub = _dataclass_of(fields[key].type)
+        if sub is not None:
+            _check_keys(value, sub, path)
+        item = _list_item_dataclass(fields[key].type)
+        if item is not None and isinstance(value, list):
+            for i, entry in enumerate(value):
+                _check_keys(entry, item, f"{path}[{i}]")
+
+
+_SECTION_TYPES: dict[str, type] = {
+    "BackboneSection": BackboneSection,
+    "HeadsSection": HeadsSection,
+    "FreezeSection": FreezeSection,
+    "OptimSection": OptimSection,
+    "EvalSection": EvalSection,
+    "ParamGroupSection": ParamGroupSection,
+}
+
+
+def _dataclass_of(annotation: Any) -> type | None:
+    return _SECTION_TYPES.get(str(annotation))
+
+
+def _list_item_dataclass(annotation: Any) -> type | None:
+    text = str(annotation)
+    if text.startswith("list[") and text.endswith("]"):
+        return _SECTION_TYPES.get(text[5:-1])
+    return None
+
+
+def check_signature_keys(options: dict[str, Any], target: Callable[..., Any], where: str) -> None:
+    """Raise on keys of ``options`` that ``target`` does not accept as keyword arguments."""
+    params = inspect.signature(target).parameters
+    if any(p.kind is inspect.Parameter.VAR_KEYWORD for p in params.values()):
+        return
+    valid = [n for n, p in params.items() if n != "self" and p.kind is not inspect.Parameter.VAR_POSITIONAL]
+    for key in options:
+        if key not in valid:
+            raise ConfigError(f"unknown recipe key {where}.{key}{_suggest(str(key), valid)}")
+
+
+def _check_components(recipe: Recipe) -> None:
+    import lightning
+
+    check_signature_keys(recipe.trainer, lightning.Trainer.__init__, "trainer")
+    if recipe.data:
+        from gpa_adapt.data import VideoWindowDataModule
+
+        check_signature_keys(recipe.data, VideoWindowDataModule.__init__, "data")
+    if recipe.loss:
+        from gpa_adapt.losses import GPALoss
+
+        GPALoss.from_config(dict(recipe.loss))
+
+
+def _check_values(recipe: Recipe) -> None:
+    if recipe.backbone.init not in INIT_MODES:
+        raise ConfigError(
+            f"recipe key backbone.init={recipe.backbone.init!r} is not one of {sorted(INIT_MODES)}"
+            f"{_suggest(recipe.backbone.init, INIT_MODES).replace('valid keys', 'valid values')}"
+        )
+    if recipe.heads.mode not in ("gpa", "vggt"):
+        raise ConfigError(f"recipe key heads.mode={recipe.heads.mode!r}; expected 'gpa' or 'vggt'")
+    if not 0 < recipe.heads.min_depth < recipe.heads.max_depth:
+        raise ConfigError(
+            f"recipe keys heads.min_depth={recipe.heads.min_depth} and "
+            f"heads.max_depth={recipe.heads.max_depth} "
+            "must satisfy 0 < min_depth < max_depth"
+        )
+
+
+def _to_recipe(cfg: DictConfig, origin: str) -> Recipe:
+    try:
+        plain = OmegaConf.to_container(cfg, resolve=True)
+    except OmegaConfBaseException as err:
+        raise ConfigError(f"{origin}: cannot resolve recipe: {err}") from None
+    _check_keys(plain, Recipe, "")
+    try:
+        typed = OmegaConf.merge(OmegaConf.structured(Recipe), plain)
+        recipe = OmegaConf.to_object(typed)
+    except OmegaConfBaseException as err:
+        key = getattr(err, "full_key", None)
+        first_line = str(err).splitlines()[0] if str(err) else type(err).__name__
+        raise ConfigError(f"{origin}: bad value for recipe key {key!r}: {first_line}") from None
+    assert isinstance(recipe, Recipe)
+    return recipe
+
+
+def parse_overrides(overrides: Sequence[str]) -> DictConfig:
+    """``["trainer.max_steps=200", "data.window=10"]`` as a config; malformed items are errors."""
+    for item in overrides:
+        if "=" not in item or item.startswith("="):
+            raise ConfigError(f"override {item!r} must look like key.path=value")
+    try:
+        return OmegaConf.from_dotlist(list(overrides))
+    except OmegaConfBaseException as err:
+        raise ConfigError(f"bad override in {list(overrides)}: {err}") from None
+
+
+def load_recipe(
+    source: str | Path | dict[str, Any] | Recipe | None = None,
+    overrides: Sequence[str] | dict[str, Any] = (),
+    *,
+    check_components: bool = True,
+) -> Recipe:
+    """A validated :class:`Recipe` from a name, a path, a mapping or a recipe, plus overrides.
+
+    ``None`` gives the packaged ``base`` recipe. Mappings may carry ``defaults`` like files do
+    (parents resolved among the packaged recipes).
+    """
+    if isinstance(source, Recipe):
+        cfg = OmegaConf.structured(source)
+        origin = "<Recipe>"
+    elif isinstance(source, dict):
+        data = dict(source)
+        parents = data.pop("defaults", [])
+        cfg = OmegaConf.create({})
+        for parent in [parents] if isinstance(parents, str) else parents:
+            cfg = OmegaConf.merge(cfg, _compose(recipe_path(parent)))
+        cfg = OmegaConf.merge(cfg, OmegaConf.create(data))
+        origin = "<mapping>"
+    else:
+        path = recipe_path("base" if source is None else source)
+        cfg = _compose(path)
+        origin = str(path)
+    extra = OmegaConf.create(dict(overrides)) if isinstance(overrides, dict) else parse_overrides(overrides)
+    cfg = OmegaConf.merge(cfg, extra)
+    recipe = _to_recipe(cfg if isinstance(cfg, DictConfig) else OmegaConf.create({}), origin)
+    _check_values(recipe)
+    if check_components:
+        _check_components(recipe)
+    return recipe
+
+
+def recipe_to_dict(recipe: Recipe) -> dict[str, Any]:
+    """Plain nested containers (JSON/YAML-serialisable)."""
+    container = OmegaConf.to_container(OmegaConf.structured(recipe), resolve=True)
+    assert isinstance(container, dict)
+    return container
+
+
+def recipe_to_yaml(recipe: Recipe) -> str:
+    """The resolved recipe as YAML text (what ``RUN_DIR/config.yaml`` holds)."""
+    return OmegaConf.to_yaml(OmegaConf.structured(recipe))
