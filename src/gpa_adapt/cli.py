@@ -403,6 +403,58 @@ def _cmd_recipes(args: argparse.Namespace) -> int:
     return 0
 
 
+def _plan_config(source: Any, preset: str | None) -> Any:
+    """The network config a plan is for: a named preset, or the checkpoint's (header only, no weights)."""
+    from gpa_adapt.backbone import VGGTConfig
+    from gpa_adapt.backbone.checkpoint_files import open_tensor_file, resolve_checkpoint
+    from gpa_adapt.backbone.config_inference import infer_config
+    from gpa_adapt.backbone.loading import _config_from_metadata, _detect_prefix
+    from gpa_adapt.module import _GPA_HEADS, resolve_source
+
+    if preset is None and isinstance(source, str) and source.startswith("preset:"):
+        preset = source.split(":", 1)[1]
+    if preset is not None:
+        return VGGTConfig.preset(preset).with_heads(_GPA_HEADS)
+    path = resolve_source(source)
+    if not Path(path).exists():
+        raise ConfigError(
+            f"backbone.source {source!r} does not exist; point it at your checkpoint or plan for a "
+            "named architecture with --preset vggt-1b"
+        )
+    reader = open_tensor_file(resolve_checkpoint(path))
+    try:
+        config = _config_from_metadata(getattr(reader, "metadata", {}) or {}, str(path))
+        if config is None:
+            shapes = reader.shapes()
+            prefix = _detect_prefix(list(shapes), str(path))
+            config = infer_config({k[len(prefix) :]: v for k, v in shapes.items() if k.startswith(prefix)})
+    finally:
+        reader.close()
+    return config.with_heads([h for h in _GPA_HEADS if h in config.heads])
+
+
+def _cmd_plan(args: argparse.Namespace) -> int:
+    from gpa_adapt.plan import plan_memory
+
+    recipe = _load(args)
+    data = recipe.data
+    size = data.get("resize") or recipe.eval.resize
+    if not size:
+        raise ConfigError("the recipe sets no data.resize [H, W]; add data.resize=[154,518] to plan")
+    plan = plan_memory(
+        _plan_config(recipe.backbone.source, args.preset),
+        list(recipe.freeze.train),
+        frozen=list(recipe.freeze.freeze),
+        window=int(data.get("size", recipe.eval.window)),
+        image_hw=(int(size[0]), int(size[1])),
+        batch_size=int(data.get("batch_size", 1)),
+        precision=str(recipe.trainer.get("precision", "32-true")),
+        checkpointing=bool(recipe.optim.activation_checkpointing),
+    )
+    print(plan.format())
+    return 0
+
+
 def _add_recipe_args(parser: argparse.ArgumentParser, required: bool = True) -> None:
     parser.add_argument(
         "--recipe", required=required, help="packaged recipe name (kitti, boreas, demo, ...) or a YAML path"
@@ -485,6 +537,15 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
     p.add_argument("--name", default="00", help="sequence name (default 00)")
     p.set_defaults(handler=_cmd_synth)
+
+    p = sub.add_parser(
+        "plan", help="predicted parameter/gradient/optimizer/activation memory of a recipe's training step"
+    )
+    _add_recipe_args(p)
+    p.add_argument(
+        "--preset", help="plan for a named architecture (vggt-1b, tiny) instead of backbone.source"
+    )
+    p.set_defaults(handler=_cmd_plan)
 
     p = sub.add_parser("list-terms", help="registered loss terms (built-ins and plugins)")
     p.set_defaults(handler=_cmd_list_terms)

@@ -231,7 +231,12 @@ def _vggt_1b() -> VGGTConfig:
 
 def _tiny() -> VGGTConfig:
     """The size of the reference vectors' tiny model (about 1 M parameters)."""
-    dpt = {"dim_in": 96, "features": 16, "out_channels": (8, 16, 32, 32), "intermediate_layer_idx": (1, 2, 4, 5)}
+    dpt = {
+        "dim_in": 96,
+        "features": 16,
+        "out_channels": (8, 16, 32, 32),
+        "intermediate_layer_idx": (1, 2, 4, 5),
+    }
     return VGGTConfig(
         img_size=70,
         embed_dim=48,
@@ -276,8 +281,14 @@ def _block(cfg: dict[str, Any], name: str) -> dict[str, Any] | None:
 def _from_reference(cfg: dict[str, Any]) -> VGGTConfig:
     agg_block = cfg["aggregator"]
     vit_block = cfg.get("patch_embed_vit") or {}
-    dino = DinoConfig(**_pick(vit_block, DinoConfig)) if vit_block else DinoConfig(
-        img_size=agg_block["img_size"], patch_size=agg_block["patch_size"], embed_dim=agg_block["embed_dim"]
+    dino = (
+        DinoConfig(**_pick(vit_block, DinoConfig))
+        if vit_block
+        else DinoConfig(
+            img_size=agg_block["img_size"],
+            patch_size=agg_block["patch_size"],
+            embed_dim=agg_block["embed_dim"],
+        )
     )
     aggregator = AggregatorConfig(**_pick(agg_block, AggregatorConfig), patch_embed=dino)
 
@@ -307,7 +318,9 @@ def _from_reference(cfg: dict[str, Any]) -> VGGTConfig:
         feature_extractor = DPTHeadConfig(**_pick(fe_block, DPTHeadConfig))
         feature_extractor.output_dim = feature_extractor.features
         if tr_block is None:
-            tr_block = {k: head[k] for k in ("stride", "corr_levels", "corr_radius", "hidden_size") if k in head}
+            tr_block = {
+                k: head[k] for k in ("stride", "corr_levels", "corr_radius", "hidden_size") if k in head
+            }
             tr_block["latent_dim"] = head.get("features", 128)
             tr_block["predict_conf"] = head.get("predict_conf", True)
         track = TrackHeadConfig(
