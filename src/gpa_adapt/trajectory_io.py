@@ -66,20 +66,28 @@ class Trajectory:
         return int(self.poses.shape[0])
 
 
-def _data_lines(path: Path) -> list[tuple[int, list[str]]]:
-    """Non-empty, non-comment lines as ``(1-based line number, tokens)``."""
+def read_data_lines(path: Path, what: str) -> list[tuple[int, str]]:
+    """Non-empty, non-``#`` lines of a text file as ``(1-based line number, stripped text)``.
+
+    ``what`` names the file's role in errors ("trajectory file", "calibration file", ...).
+    """
     try:
         text = path.read_text(encoding="utf-8")
     except FileNotFoundError as err:
-        raise DataError(f"trajectory file {path} does not exist") from err
+        raise DataError(f"{what} {path} does not exist") from err
     except (OSError, UnicodeDecodeError) as err:
-        raise DataError(f"cannot read trajectory file {path}: {err}") from err
-    rows = []
+        raise DataError(f"cannot read {what} {path}: {err}") from err
+    lines = []
     for number, line in enumerate(text.splitlines(), start=1):
         stripped = line.strip()
-        if not stripped or stripped.startswith("#"):
-            continue
-        rows.append((number, stripped.replace(",", " ").split()))
+        if stripped and not stripped.startswith("#"):
+            lines.append((number, stripped))
+    return lines
+
+
+def _data_lines(path: Path) -> list[tuple[int, list[str]]]:
+    """Non-empty, non-comment lines as ``(1-based line number, tokens)``."""
+    rows = [(n, text.replace(",", " ").split()) for n, text in read_data_lines(path, "trajectory file")]
     if not rows:
         raise DataError(f"trajectory file {path} contains no poses")
     return rows

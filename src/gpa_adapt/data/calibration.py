@@ -19,6 +19,7 @@ import torch
 import yaml
 
 from gpa_adapt.errors import DataError
+from gpa_adapt.trajectory_io import read_data_lines
 
 __all__ = [
     "INTRINSICS_FILE_NAMES",
@@ -182,21 +183,6 @@ def find_intrinsics_file(*folders: Path) -> Path | None:
     return None
 
 
-def _read_lines(path: Path, what: str) -> list[tuple[int, str]]:
-    try:
-        text = path.read_text(encoding="utf-8")
-    except FileNotFoundError as err:
-        raise DataError(f"{what} {path} does not exist") from err
-    except (OSError, UnicodeDecodeError) as err:
-        raise DataError(f"cannot read {what} {path}: {err}") from err
-    lines = []
-    for number, line in enumerate(text.splitlines(), start=1):
-        stripped = line.strip()
-        if stripped and not stripped.startswith("#"):
-            lines.append((number, stripped))
-    return lines
-
-
 def _numbers(tokens: Sequence[str], path: Path, number: int) -> np.ndarray:
     try:
         values = np.array([float(token) for token in tokens], dtype=np.float64)
@@ -216,7 +202,7 @@ def read_projection_lines(path: str | Path) -> dict[str, np.ndarray]:
     path = Path(path)
     matrices: dict[str, np.ndarray] = {}
     unlabeled = 0
-    for number, line in _read_lines(path, "calibration file"):
+    for number, line in read_data_lines(path, "calibration file"):
         label, colon, rest = line.partition(":")
         if colon:
             label = label.strip()
@@ -239,7 +225,7 @@ def read_matrix_file(path: str | Path, what: str = "matrix file") -> np.ndarray:
     path = Path(path)
     rows = []
     width = None
-    for number, line in _read_lines(path, what):
+    for number, line in read_data_lines(path, what):
         tokens = line.replace(",", " ").split()
         if width is None:
             width = len(tokens)
@@ -257,7 +243,7 @@ def read_times_file(path: str | Path, column: int = 0) -> np.ndarray:
     """``(N,)`` float64 values of one column (default the first) of a text file, one row per frame."""
     path = Path(path)
     values = []
-    for number, line in _read_lines(path, "timestamps file"):
+    for number, line in read_data_lines(path, "timestamps file"):
         tokens = line.replace(",", " ").split()
         if len(tokens) <= column:
             raise DataError(f"{path} line {number}: expected at least {column + 1} values, got {len(tokens)}")
