@@ -88,3 +88,17 @@ def test_resolved_yaml_round_trips(tmp_path):
     recipe = load_recipe("demo", ["trainer.max_steps=3"])
     saved = _write(tmp_path / "config.yaml", recipe_to_yaml(recipe))
     assert load_recipe(saved) == recipe
+
+
+def test_threads_key_is_validated_and_applied(tmp_path):
+    import torch
+
+    from gpa_adapt.cli import main
+
+    before = torch.get_num_threads()
+    try:
+        assert main(["fit", "--recipe", "tiny", "--out", str(tmp_path / "bad"), "threads=0"]) == 2
+        assert main(["fit", "--recipe", "tiny", "--out", str(tmp_path / "ok"), "threads=1"]) == 0
+        assert torch.get_num_threads() == 1
+    finally:
+        torch.set_num_threads(before)

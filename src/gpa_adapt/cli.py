@@ -170,6 +170,7 @@ def fit(
     ``logs/metrics.csv``, ``adapted.safetensors``, ``summary.json`` and the trajectory plots.
     """
     import lightning as L
+    import torch
 
     from gpa_adapt.data import VideoWindowDataModule
     from gpa_adapt.module import GPAModule, _load_network
@@ -188,6 +189,10 @@ def fit(
         print(text, flush=True)
         (run_dir / "config.yaml").write_text(text)
 
+    if recipe.threads is not None:
+        if recipe.threads < 1:
+            raise ConfigError(f"threads must be a positive number of CPU threads, got {recipe.threads}")
+        torch.set_num_threads(recipe.threads)
     L.seed_everything(recipe.seed, workers=True, verbose=False)
     summary: dict[str, Any] = {"run_dir": str(run_dir), "recipe": recipe_to_dict(recipe)}
     source = recipe.backbone.source

@@ -150,6 +150,9 @@ class Recipe:
     """A whole run. ``loss``, ``data`` and ``trainer`` are checked by the components they configure."""
 
     seed: int = 0
+    # CPU threads torch may use (None: torch's default). Results of a run are reproducible for a
+    # given thread count; the demo pins 1 so its numbers are the same on every machine.
+    threads: int | None = None
     backbone: BackboneSection = field(default_factory=BackboneSection)
     heads: HeadsSection = field(default_factory=HeadsSection)
     freeze: FreezeSection = field(default_factory=FreezeSection)
