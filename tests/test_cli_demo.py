@@ -26,8 +26,12 @@ def test_demo_pipeline_reports_before_and_after(tmp_path):
 
 @pytest.mark.slow
 def test_demo_adaptation_reduces_ate(tmp_path):
-    """The full demo recipe on its fixed seed: adaptation must lower ATE on the target domain."""
+    """The full demo recipe on its fixed seed: adaptation must lower ATE on the target domain by 10 %+.
+
+    Measured 3.45 m -> 0.93 m (1 torch thread) and 0.94 m (2 threads); the margin leaves room for
+    thread-count and platform noise while still failing on a no-op or harmful adaptation.
+    """
     out = tmp_path / "demo"
     assert main(["fit", "--recipe", "demo", "--out", str(out), "trainer.enable_progress_bar=false"]) == 0
     summary = json.loads((out / "summary.json").read_text())
-    assert summary["after"]["ate_rmse"] < summary["before"]["ate_rmse"]
+    assert summary["after"]["ate_rmse"] < 0.9 * summary["before"]["ate_rmse"]
