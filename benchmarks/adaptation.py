@@ -21,6 +21,7 @@ runs goes to ``--json`` (default ``benchmarks/results/adaptation.json``).
 from __future__ import annotations
 
 import argparse
+import fnmatch
 import json
 import math
 import statistics
@@ -142,11 +143,17 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--threads", type=int, default=1, help="torch threads per run (default 1)")
     parser.add_argument("--only", choices=("suite", "tables"), help="only the suite or only Table II / IV")
     parser.add_argument("--quick", action="store_true", help="2 targets, 1 seed, no tables")
+    parser.add_argument(
+        "--targets", nargs="+", metavar="GLOB", help="only the targets matching these globs (e.g. 'snow/*')"
+    )
+    parser.add_argument("overrides", nargs="*", help="recipe overrides applied to every run (key=value)")
     parser.add_argument("--json", type=Path, default=ROOT / "benchmarks" / "results" / "adaptation.json")
     args = parser.parse_args(argv)
     suite = targets(args.frames, args.size, args.quick)
+    if args.targets:
+        suite = {k: v for k, v in suite.items() if any(fnmatch.fnmatch(k, g) for g in args.targets)}
     seeds = 1 if args.quick else args.seeds
-    base = {"recipe": args.recipe, "threads": args.threads, "overrides": []}
+    base = {"recipe": args.recipe, "threads": args.threads, "overrides": list(args.overrides)}
     jobs: list[dict[str, Any]] = []
     if args.only != "tables":
         for label, spec in suite.items():
@@ -176,7 +183,7 @@ def main(argv: list[str] | None = None) -> int:
                         "seed": 0,
                         "before": False,
                         "baselines": [],
-                        "overrides": [f"backbone.init={init}"],
+                        "overrides": [*args.overrides, f"backbone.init={init}"],
                     }
                 )
         for name in PAPER_TABLE_IV:
@@ -192,7 +199,7 @@ def main(argv: list[str] | None = None) -> int:
                         "seed": 0,
                         "before": False,
                         "baselines": [],
-                        "overrides": extra,
+                        "overrides": [*args.overrides, *extra],
                     }
                 )
     start = time.time()

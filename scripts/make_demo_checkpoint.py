@@ -5,14 +5,22 @@ with camera and depth heads only) learns VGGT's outputs — the 9-number pose en
 depth with an ``expp1`` confidence, in VGGT's normalised scale — from the exact ground truth of
 ``clear`` synthetic sequences. ``recipes/demo.yaml`` then adapts it, self-supervised, to another preset.
 
-Losses follow VGGT's training recipe in spirit: L1 on every camera-head iteration (later iterations
-weigh more), and the confidence-weighted depth error ``C·|d - d*| - alpha·log C``. Ground truth of a
-window is expressed in frame 0's camera and divided by the window's mean valid depth (VGGT normalises
-by the mean distance of the points to the first camera).
+Training data covers the motion a driving camera sees: every route of the renderer but the loop
+(gentle curves both ways, 90-degree junction turns, hills with pitch and roll from bumps), speed
+changes and stops, several focal lengths and principal points; windows of 3 to 6 frames with frame
+steps 1 to 3. Losses follow VGGT's recipe in spirit: L1 on every camera-head iteration (later
+iterations weigh more) with the quaternion slots weighted up (``--rotation-weight``: a degree of
+rotation moves a quaternion slot by only 0.009, so unweighted L1 is all translation and field of
+view), and the confidence-weighted depth error ``C·|d - d*| - alpha·log C``. Ground truth of a window
+is expressed in frame 0's camera and divided by the window's mean valid depth (VGGT normalises by the
+mean distance of the points to the first camera).
+
+At the end the script scores the network (VGGT reading) and the constant-velocity baseline on
+held-out ``clear`` sequences of turning routes (seeds never used for training) and prints both.
 
 Usage::
 
-    python scripts/make_demo_checkpoint.py [--minutes 14] [--out src/gpa_adapt/assets/demo-clear.safetensors]
+    python scripts/make_demo_checkpoint.py [--minutes 75] [--threads 2] [--out PATH]
 """
 
 from __future__ import annotations
@@ -31,6 +39,12 @@ from gpa_adapt.synth import render_sequence
 
 DEFAULT_OUT = Path(__file__).resolve().parents[1] / "src" / "gpa_adapt" / "assets" / "demo-clear.safetensors"
 SIZE = (56, 168)
+ROUTES = ("curves", "junctions", "hills", "mixed")
+HELD_OUT = (
+    "synth:clear?route=junctions&frames=60&seed={seed}&size=56x168&stops=0",
+    "synth:clear?route=curves&frames=60&seed={seed}&size=56x168&stops=0",
+)
+HELD_OUT_SEEDS = (9001, 9002)  # training renders use seeds 100 + i, far from these
 
 
 def demo_config() -> VGGTConfig:
@@ -39,21 +53,40 @@ def demo_config() -> VGGTConfig:
 
 
 def render_training_set(count: int, frames: int, seed: int) -> list:
-    """``count`` clear sequences of ``frames`` frames at :data:`SIZE`."""
-    return [render_sequence("clear", frames, size=SIZE, seed=seed + i) for i in range(count)]
+    """``count`` clear sequences of ``frames`` frames at :data:`SIZE`, cycling through the routes
+    with random focal scale, principal point, stops and speed changes."""
+    sequences = []
+    for i in range(count):
+        g = torch.Generator().manual_seed(seed + i)
+        u = torch.rand(4, generator=g).tolist()
+        sequences.append(
+            render_sequence(
+                "clear",
+                frames,
+                size=SIZE,
+                seed=seed + i,
+                route=ROUTES[i % len(ROUTES)],
+                stops=int(i % 3 == 0),
+                focal_scale=0.8 + 0.5 * u[0],
+                principal_dx=0.06 * (u[1] - 0.5),
+                principal_dy=0.06 * (u[2] - 0.5),
+                speed_change=0.5 * u[3],
+            )
+        )
+    return sequences
 
 
 def sample_batch(
-    sequences: list, batch: int, window: int, generator: torch.Generator
+    sequences: list, batch: int, window: int, generator: torch.Generator, max_step: int = 3
 ) -> dict[str, torch.Tensor]:
-    """Random windows (frame step 1 or 2) with VGGT-normalised ground truth.
+    """Random windows (frame step 1 to ``max_step``) with VGGT-normalised ground truth.
 
     Returns ``images (B, S, 3, H, W)``, ``pose_enc (B, S, 9)``, ``depth (B, S, H, W)`` (0 = invalid).
     """
     images, encodings, depths = [], [], []
     for _ in range(batch):
         seq = sequences[int(torch.randint(len(sequences), (1,), generator=generator))]
-        step = int(torch.randint(1, 3, (1,), generator=generator))
+        step = int(torch.randint(1, max_step + 1, (1,), generator=generator))
         start = int(torch.randint(len(seq.images) - (window - 1) * step, (1,), generator=generator))
         idx = torch.arange(start, start + window * step, step)
         poses = seq.gt_poses[idx].double()
@@ -70,13 +103,18 @@ def sample_batch(
     return {"images": torch.stack(images), "pose_enc": torch.stack(encodings), "depth": torch.stack(depths)}
 
 
-def supervised_loss(model: torch.nn.Module, batch: dict[str, torch.Tensor], alpha: float = 0.2) -> tuple:
+def supervised_loss(
+    model: torch.nn.Module, batch: dict[str, torch.Tensor], rotation_weight: float = 10.0, alpha: float = 0.2
+) -> tuple:
     """VGGT-style camera + confidence-weighted depth loss; returns ``(total, camera, depth)``."""
     out = model(batch["images"])
     target = batch["pose_enc"]
+    slot_weight = torch.ones(target.shape[-1])
+    slot_weight[3:7] = rotation_weight
     iterations = out["pose_enc_list"]
     weights = [0.6 ** (len(iterations) - 1 - i) for i in range(len(iterations))]
-    camera = sum(w * (p - target).abs().mean() for w, p in zip(weights, iterations)) / sum(weights)
+    camera = sum(w * ((p - target).abs() * slot_weight).mean() for w, p in zip(weights, iterations))
+    camera = camera / sum(weights)
     depth, conf = out["depth"][..., 0], out["depth_conf"]
     valid = batch["depth"] > 0
     err = (depth - batch["depth"]).abs()
@@ -84,8 +122,17 @@ def supervised_loss(model: torch.nn.Module, batch: dict[str, torch.Tensor], alph
     return 5.0 * camera + depth_loss, camera.detach(), depth_loss.detach()
 
 
-def train(minutes: float, seed: int, sequences: int, frames: int, log_every: int = 50) -> torch.nn.Module:
-    """Pre-train the demo network for a wall-clock budget; returns it in eval mode."""
+def train(
+    minutes: float,
+    seed: int,
+    sequences: int,
+    frames: int,
+    batch: int = 4,
+    lr: float = 5e-4,
+    rotation_weight: float = 10.0,
+    log_every: int = 100,
+) -> torch.nn.Module:
+    """Pre-train the demo network for a wall-clock budget (cosine LR over it); returns it in eval mode."""
     torch.manual_seed(seed)
     generator = torch.Generator().manual_seed(seed)
     t0 = time.time()
@@ -93,40 +140,76 @@ def train(minutes: float, seed: int, sequences: int, frames: int, log_every: int
     print(f"rendered {sequences} x {frames} frames in {time.time() - t0:.0f} s", flush=True)
     model = build_vggt(demo_config())
     model.train()
-    optimizer = torch.optim.AdamW(model.parameters(), lr=5e-4, weight_decay=0.01)
+    optimizer = torch.optim.AdamW(model.parameters(), lr=lr, weight_decay=0.01)
     budget = minutes * 60.0
     start = time.time()
     step = 0
     while time.time() - start < budget:
         progress = (time.time() - start) / budget
-        lr = 5e-4 * min(1.0, (step + 1) / 100) * (0.05 + 0.95 * 0.5 * (1 + math.cos(math.pi * progress)))
+        factor = min(1.0, (step + 1) / 200) * (0.02 + 0.98 * 0.5 * (1 + math.cos(math.pi * progress)))
         for group in optimizer.param_groups:
-            group["lr"] = lr
-        total, camera, depth = supervised_loss(model, sample_batch(data, 2, 6, generator))
+            group["lr"] = lr * factor
+        window = int(torch.randint(3, 7, (1,), generator=generator))
+        total, camera, depth = supervised_loss(
+            model, sample_batch(data, batch, window, generator), rotation_weight
+        )
         optimizer.zero_grad(set_to_none=True)
         total.backward()
         torch.nn.utils.clip_grad_norm_(model.parameters(), 1.0)
         optimizer.step()
         if step % log_every == 0:
-            print(f"step {step:5d}  lr {lr:.2e}  camera {camera:.4f}  depth {depth:.4f}", flush=True)
+            elapsed = time.time() - start
+            print(
+                f"step {step:6d}  {elapsed:6.0f} s  lr {lr * factor:.2e}  "
+                f"camera {camera:.4f}  depth {depth:.4f}",
+                flush=True,
+            )
         step += 1
     print(f"{step} steps in {time.time() - start:.0f} s", flush=True)
     return model.eval()
 
 
+def score_held_out(model: torch.nn.Module) -> dict[str, float]:
+    """ATE RMSE (m, Sim(3)) of the network (VGGT reading, the demo's eval windows) and of constant
+    velocity, pooled over the held-out turning sequences."""
+    from gpa_adapt.adapt import GPAModule
+    from gpa_adapt.adapt.evaluate import evaluate_baselines, evaluate_model
+    from gpa_adapt.recipe import load_recipe
+
+    specs = [spec.format(seed=s) for spec in HELD_OUT for s in HELD_OUT_SEEDS]
+    recipe = load_recipe("bench", ["heads.mode=vggt", "eval.plot=false"])
+    module = GPAModule(recipe, model=model)
+    network = evaluate_model(module, specs, recipe.eval)
+    baselines, _ = evaluate_baselines(specs, ["constant_velocity"], recipe.eval.align)
+    return {"network": network["ate_rmse"], "constant_velocity": baselines["constant_velocity"]["ate_rmse"]}
+
+
 def main(argv: list[str] | None = None) -> Path:
     """Command-line entry point; returns the written path."""
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--minutes", type=float, default=14.0, help="training wall-clock budget (default 14)")
-    parser.add_argument("--sequences", type=int, default=4, help="clear sequences to render (default 4)")
-    parser.add_argument("--frames", type=int, default=40, help="frames per sequence (default 40)")
+    parser.add_argument("--minutes", type=float, default=75.0, help="training wall-clock budget (default 75)")
+    parser.add_argument("--sequences", type=int, default=24, help="clear sequences to render (default 24)")
+    parser.add_argument("--frames", type=int, default=60, help="frames per sequence (default 60)")
+    parser.add_argument("--batch", type=int, default=4, help="windows per step (default 4)")
+    parser.add_argument("--lr", type=float, default=5e-4, help="peak learning rate (default 5e-4)")
+    parser.add_argument(
+        "--rotation-weight", type=float, default=10.0, help="quaternion slot weight (default 10)"
+    )
     parser.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
-    parser.add_argument("--threads", type=int, default=1, help="torch CPU threads (default 1)")
+    parser.add_argument("--threads", type=int, default=2, help="torch CPU threads (default 2)")
     parser.add_argument("--out", type=Path, default=DEFAULT_OUT, help=f"output file (default {DEFAULT_OUT})")
     args = parser.parse_args(argv)
-    if args.threads:
-        torch.set_num_threads(args.threads)
-    model = train(args.minutes, args.seed, args.sequences, args.frames)
+    torch.set_num_threads(args.threads)
+    model = train(
+        args.minutes, args.seed, args.sequences, args.frames, args.batch, args.lr, args.rotation_weight
+    )
+    scores = score_held_out(model)
+    print(
+        f"held-out clear turning routes, ATE rmse: network {scores['network']:.3f} m, "
+        f"constant velocity {scores['constant_velocity']:.3f} m "
+        f"(ratio {scores['network'] / scores['constant_velocity']:.2f})",
+        flush=True,
+    )
     args.out.parent.mkdir(parents=True, exist_ok=True)
     size = save_backbone(model, args.out)
     print(f"wrote {args.out} ({size / 1e6:.1f} MB)")

@@ -1,4 +1,4 @@
-"""The README's main job: ``gpa-adapt fit --recipe demo`` (before/after ATE on snowy streets)."""
+"""The README's main job: ``gpa-adapt fit --recipe demo`` (before/after ATE and baselines on a snowy turn)."""
 
 from __future__ import annotations
 
@@ -25,13 +25,15 @@ def test_demo_pipeline_reports_before_and_after(tmp_path):
 
 
 @pytest.mark.slow
-def test_demo_adaptation_reduces_ate(tmp_path):
-    """The full demo recipe on its fixed seed: adaptation must lower ATE on the target domain by 10 %+.
-
-    Measured 3.45 m -> 0.93 m (1 torch thread) and 0.94 m (2 threads); the margin leaves room for
-    thread-count and platform noise while still failing on a no-op or harmful adaptation.
-    """
+def test_demo_adaptation_beats_before_and_constant_velocity(tmp_path):
+    """The full demo recipe on its fixed target (a 90-degree junction turn with speed changes): the
+    adapted trajectory must beat both unadapted readings and the constant-velocity baseline, and the
+    summary must carry the baselines the README prints next to it."""
     out = tmp_path / "demo"
     assert main(["fit", "--recipe", "demo", "--out", str(out), "trainer.enable_progress_bar=false"]) == 0
     summary = json.loads((out / "summary.json").read_text())
-    assert summary["after"]["ate_rmse"] < 0.9 * summary["before"]["ate_rmse"]
+    after = summary["after"]["ate_rmse"]
+    assert set(summary["baselines"]) == {"constant_velocity", "opencv_vo"}
+    assert after < summary["before"]["ate_rmse"]
+    assert after < summary["before_gpa"]["ate_rmse"]
+    assert after < summary["baselines"]["constant_velocity"]["ate_rmse"]

@@ -135,7 +135,7 @@ def test_optimizer_groups_follow_the_recipe():
     config = module.configure_optimizers()
     groups = {g["name"]: g for g in config["optimizer"].param_groups}
     assert groups["group0"]["initial_lr"] == pytest.approx(1e-4)  # aggregator.* at lr_scale 0.1 (base recipe)
-    assert groups["default"]["initial_lr"] == pytest.approx(1e-3)
+    assert groups["fresh"]["initial_lr"] == pytest.approx(1e-3)  # tiny re-draws the heads
     trainable = sum(p.numel() for p in module.parameters() if p.requires_grad)
     assert sum(p.numel() for g in groups.values() for p in g["params"]) == trainable
 
@@ -163,7 +163,9 @@ def test_export_round_trips_and_refuses_to_overwrite(tmp_path):
 
 
 def test_groups_naming_only_frozen_parameters_are_not_an_error():
-    module = GPAModule.from_backbone(_network(), "tiny", **{"freeze.train": ["camera_head", "depth_head"]})
+    module = GPAModule.from_backbone(
+        _network(), "tiny", **{"freeze.train": ["camera_head", "depth_head"], "backbone.init": "full"}
+    )
     groups = module.configure_optimizers()["optimizer"].param_groups
     assert [g["name"] for g in groups] == ["default"]
 
@@ -179,3 +181,33 @@ def test_non_finite_gradient_skips_the_optimizer_step():
     params[1].grad = torch.ones_like(params[1])
     module.on_before_optimizer_step(None)
     assert params[1].grad is not None and module.skipped_steps == 1
+
+
+def test_fresh_parameters_get_their_own_rate_and_warm_up_alone():
+    module = GPAModule.from_backbone(
+        _network(),
+        "tiny",
+        **{
+            "backbone.init": "heads",
+            "optim.lr": 1e-3,
+            "optim.warmup_steps": 0,
+            "optim.fresh_lr_scale": 10.0,
+            "optim.fresh_warmup_steps": 3,
+        },
+    )
+    config = module.configure_optimizers()
+    optimizer, scheduler = config["optimizer"], config["lr_scheduler"]["scheduler"]
+    groups = {g["name"]: g for g in optimizer.param_groups}
+    fresh = {id(p) for p in groups["fresh"]["params"]}
+    names = {n for n, p in module.model.named_parameters() if id(p) in fresh}
+    params = dict(module.model.named_parameters())
+    assert names == {n for n in module.reinitialised if params[n].requires_grad}
+    assert all(n.startswith(("camera_head.", "depth_head.")) for n in names)
+    assert groups["fresh"]["initial_lr"] == pytest.approx(1e-2)
+    for step in range(5):
+        lrs = {g["name"]: g["lr"] for g in optimizer.param_groups}
+        assert lrs["fresh"] > 0
+        others = [v for k, v in lrs.items() if k != "fresh"]
+        assert others and all((v == 0) == (step < 3) for v in others), (step, lrs)
+        optimizer.step()
+        scheduler.step()

@@ -227,6 +227,11 @@ def _check_values(recipe: Recipe) -> None:
         )
     if recipe.threads is not None and recipe.threads < 1:
         raise ConfigError(f"recipe key threads={recipe.threads}: expected a positive number of CPU threads")
+    if recipe.optim.fresh_warmup_steps < 0 or recipe.optim.fresh_lr_scale <= 0:
+        raise ConfigError(
+            f"recipe keys optim.fresh_warmup_steps={recipe.optim.fresh_warmup_steps} and "
+            f"optim.fresh_lr_scale={recipe.optim.fresh_lr_scale}: expected steps >= 0 and a scale > 0"
+        )
     if not 0 < recipe.heads.min_depth < recipe.heads.max_depth:
         raise ConfigError(
             f"recipe keys heads.min_depth={recipe.heads.min_depth} and "

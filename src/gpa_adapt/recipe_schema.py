@@ -104,7 +104,12 @@ class ParamGroupSection:
 
 @dataclass
 class OptimSection:
-    """AdamW with linear warm-up then cosine decay to ``min_lr_ratio * lr`` at ``trainer.max_steps``."""
+    """AdamW with linear warm-up then cosine decay to ``min_lr_ratio * lr`` at ``trainer.max_steps``.
+
+    Parameters that ``backbone.init`` draws afresh form their own group at ``fresh_lr_scale * lr``;
+    for the first ``fresh_warmup_steps`` steps only they learn (every other group's rate is 0), so
+    that fresh heads are fitted to the pretrained features before the features move under them.
+    """
 
     lr: float = 1e-4
     weight_decay: float = 0.01
@@ -113,6 +118,8 @@ class OptimSection:
     warmup_steps: int = 0
     min_lr_ratio: float = 0.01
     groups: list[ParamGroupSection] = field(default_factory=list)
+    fresh_lr_scale: float = 1.0
+    fresh_warmup_steps: int = 0
     activation_checkpointing: bool = False
 
 

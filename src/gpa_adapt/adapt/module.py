@@ -225,7 +225,7 @@ class GPAModule(L.LightningModule):
 
     def configure_optimizers(self) -> dict[str, Any]:
         """AdamW over the trainable parameters (per-group learning rates), warm-up then cosine per step."""
-        return build_optimizer(self.model, self.recipe.optim, self._total_steps())
+        return build_optimizer(self.model, self.recipe.optim, self._total_steps(), self.reinitialised)
 
     def _total_steps(self) -> int:
         trainer = self._trainer

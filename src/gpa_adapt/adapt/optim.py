@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+from collections.abc import Collection
 from typing import Any
 
 import torch
@@ -24,12 +25,16 @@ def warmup_cosine(step: int, warmup: int, total: int, min_ratio: float) -> float
     return min_ratio + (1.0 - min_ratio) * 0.5 * (1.0 + math.cos(math.pi * progress))
 
 
-def build_optimizer(model: nn.Module, optim: OptimSection, total_steps: int) -> dict[str, Any]:
+def build_optimizer(
+    model: nn.Module, optim: OptimSection, total_steps: int, fresh: Collection[str] = ()
+) -> dict[str, Any]:
     """AdamW over the trainable parameters of ``model`` and its per-step LR schedule.
 
-    Each ``optim.groups`` entry takes the trainable parameters its globs match (first group wins) at
-    ``lr * lr_scale``; the rest form the ``default`` group at ``lr``. Returns Lightning's
-    ``{"optimizer", "lr_scheduler"}`` mapping.
+    The trainable parameters named in ``fresh`` (drawn afresh by ``backbone.init``) form the
+    ``fresh`` group at ``lr * optim.fresh_lr_scale``; each ``optim.groups`` entry takes the trainable
+    parameters its globs match (first group wins) at ``lr * lr_scale``; the rest form the ``default``
+    group at ``lr``. During the first ``optim.fresh_warmup_steps`` steps only the ``fresh`` group
+    learns. Returns Lightning's ``{"optimizer", "lr_scheduler"}`` mapping.
     """
     named = [(n, p) for n, p in model.named_parameters() if p.requires_grad]
     if not named:
@@ -37,7 +42,16 @@ def build_optimizer(model: nn.Module, optim: OptimSection, total_steps: int) -> 
     every = [n for n, _ in model.named_parameters()]
     trainable = {n for n, _ in named}
     groups: list[dict[str, Any]] = []
-    taken: set[str] = set()
+    taken = set(fresh) & trainable
+    if taken:
+        groups.append(
+            {
+                "params": [p for n, p in named if n in taken],
+                "lr": optim.lr * optim.fresh_lr_scale,
+                "weight_decay": optim.weight_decay,
+                "name": "fresh",
+            }
+        )
     for i, group in enumerate(optim.groups):
         matched = match_parameters(every, group.params, f"optim.groups[{i}].params")
         names = (matched & trainable) - taken  # frozen matches are simply not optimised
@@ -52,7 +66,14 @@ def build_optimizer(model: nn.Module, optim: OptimSection, total_steps: int) -> 
     if rest:
         groups.append({"params": rest, "lr": optim.lr, "weight_decay": optim.weight_decay, "name": "default"})
     optimizer = torch.optim.AdamW(groups, lr=optim.lr, betas=tuple(optim.betas), eps=optim.eps)
-    scheduler = torch.optim.lr_scheduler.LambdaLR(
-        optimizer, lambda step: warmup_cosine(step, optim.warmup_steps, total_steps, optim.min_lr_ratio)
-    )
+    hold = optim.fresh_warmup_steps if "fresh" in {g["name"] for g in groups} else 0
+
+    def factor(step: int) -> float:
+        return warmup_cosine(step, optim.warmup_steps, total_steps, optim.min_lr_ratio)
+
+    def held(step: int) -> float:
+        return 0.0 if step < hold else factor(step)
+
+    lambdas = [factor if g["name"] == "fresh" else held for g in groups]
+    scheduler = torch.optim.lr_scheduler.LambdaLR(optimizer, lambdas)
     return {"optimizer": optimizer, "lr_scheduler": {"scheduler": scheduler, "interval": "step"}}
