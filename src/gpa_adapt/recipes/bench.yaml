@@ -4,8 +4,10 @@
 # The suite swaps in each target with data.train=[...] eval.sequences=[...]; demo.yaml names one.
 #
 # Initialisation: "VGGT + Full" of Table II (keep every pretrained weight, read the heads as GPA
-# branches). The paper's "w/o Heads" row is `backbone.init=heads`, which uses the fresh-head
-# warm-up below (optim.fresh_*: only the re-drawn heads learn at first, at a higher rate).
+# branches). The paper's "w/o Heads" row is `backbone.init=heads`. Fresh heads learn at the same
+# rate as the rest (optim.fresh_lr_scale 1, no head-only warm-up): on the demo target a faster fresh
+# camera head makes the per-window translation jitter (ATE 2.73 m at x1, 3.98 at x3, 5.26 at x10 with
+# a 50-step head-only warm-up; a 30-step head-only warm-up at x1 changes nothing, 2.72 m).
 #
 # Step budget: a short, gentle adaptation (150 steps at lr 5e-5; global-attention blocks at a tenth
 # of that through base's lr_scale, frame blocks frozen).
@@ -22,8 +24,8 @@ optim:
   lr: 5.0e-5
   warmup_steps: 20
   min_lr_ratio: 0.05
-  fresh_lr_scale: 10.0
-  fresh_warmup_steps: 50
+  fresh_lr_scale: 1.0
+  fresh_warmup_steps: 0
   activation_checkpointing: false
 data:
   window: 6
