@@ -3,9 +3,16 @@
 Input images ``(B, S, 3, H, W)`` in [0, 1]; output is one ``(B, S, P, 2*dim)`` tensor per
 alternation layer (frame-block output in the first ``dim`` channels, global-block output in the
 last) and ``patch_start_idx`` (``1 + num_register_tokens``).
+
+``forward(images, keep_layers=(4, 11, 17, 23))`` keeps only those layers: the list still has
+``depth`` entries indexed by layer number, ``None`` where a layer was not kept, so heads index it as
+before. At S = 100 frames this is the difference between 24 and 4-5 stored ``(B, S, P, 2*dim)``
+tensors; the values of the kept layers are bit-identical to the full run.
 """
 
 from __future__ import annotations
+
+from collections.abc import Collection
 
 import torch
 from torch import Tensor, nn
@@ -117,32 +124,52 @@ class Aggregator(nn.Module):
         positions = patch_positions(height // patch, width // patch, self.patch_start_idx, images.device)
         return tokens, positions[None]
 
-    def forward(self, images: Tensor) -> tuple[list[Tensor], int]:
-        """``images (B, S, 3, H, W)`` -> (``depth`` tensors ``(B, S, P, 2*dim)``, ``patch_start_idx``)."""
+    def forward(
+        self, images: Tensor, keep_layers: Collection[int] | None = None
+    ) -> tuple[list[Tensor | None], int]:
+        """``images (B, S, 3, H, W)`` -> (``depth`` entries ``(B, S, P, 2*dim)``, ``patch_start_idx``).
+
+        ``keep_layers`` (layer numbers, negative ones count from the end) limits which outputs are
+        stored; the others are ``None``. ``None`` keeps every layer.
+        """
+        depth = self.cfg.depth
+        keep = self._keep_set(keep_layers)
         batch, frames = images.shape[:2]
         tokens, positions = self.embed(images)
         num_tokens, dim = tokens.shape[1:]
         global_positions = positions.repeat(1, frames, 1)
         size = self.cfg.aa_block_size
-        outputs: list[Tensor] = []
-        frame_idx = global_idx = 0
-        for _ in range(self.cfg.depth // size):
+        outputs: list[Tensor | None] = [None] * depth
+        for step in range(depth // size):
+            layers = range(step * size, (step + 1) * size)
             kept: dict[str, list[Tensor]] = {}
             for kind in self.cfg.aa_order:
-                kept[kind] = []
                 if kind == "frame":
                     tokens = tokens.reshape(batch * frames, num_tokens, dim)
-                    for block in self.frame_blocks[frame_idx : frame_idx + size]:
-                        tokens = self._run(block, tokens, positions)
-                        kept[kind].append(tokens.reshape(batch, frames, num_tokens, dim))
-                    frame_idx += size
+                    blocks, kind_positions = self.frame_blocks, positions
                 else:
                     tokens = tokens.reshape(batch, frames * num_tokens, dim)
-                    for block in self.global_blocks[global_idx : global_idx + size]:
-                        tokens = self._run(block, tokens, global_positions)
+                    blocks, kind_positions = self.global_blocks, global_positions
+                kept[kind] = []
+                for layer in layers:
+                    tokens = self._run(blocks[layer], tokens, kind_positions)
+                    if layer in keep:  # an unkept output is freed by the next block
                         kept[kind].append(tokens.reshape(batch, frames, num_tokens, dim))
-                    global_idx += size
-            outputs.extend(
-                torch.cat([f, g], dim=-1) for f, g in zip(kept["frame"], kept["global"], strict=True)
-            )
+            kept_layers = [layer for layer in layers if layer in keep]
+            for layer, f, g in zip(kept_layers, kept["frame"], kept["global"], strict=True):
+                outputs[layer] = torch.cat([f, g], dim=-1)
         return outputs, self.patch_start_idx
+
+    def _keep_set(self, keep_layers: Collection[int] | None) -> set[int]:
+        depth = self.cfg.depth
+        if keep_layers is None:
+            return set(range(depth))
+        keep = set()
+        for layer in keep_layers:
+            if not -depth <= int(layer) < depth:
+                raise ConfigError(
+                    f"aggregator keep_layers entry {layer} is out of range for depth {depth} "
+                    f"(expected -{depth} .. {depth - 1})"
+                )
+            keep.add(int(layer) % depth)
+        return keep

@@ -2,11 +2,14 @@
 
 from __future__ import annotations
 
+from collections.abc import Sequence
+
 import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
 from gpa_adapt.backbone.config import CameraHeadConfig
+from gpa_adapt.backbone.dpt import require_layer
 from gpa_adapt.backbone.layers import Block, Mlp
 from gpa_adapt.errors import ConfigError
 
@@ -75,10 +78,10 @@ class CameraHead(nn.Module):
         )
 
     def forward(
-        self, aggregated_tokens_list: list[Tensor], num_iterations: int | None = None
+        self, aggregated_tokens_list: Sequence[Tensor | None], num_iterations: int | None = None
     ) -> list[Tensor]:
         iterations = self.cfg.num_iterations if num_iterations is None else num_iterations
-        tokens = self.token_norm(aggregated_tokens_list[-1][:, :, 0])
+        tokens = self.token_norm(require_layer(aggregated_tokens_list, -1, "camera head")[:, :, 0])
         batch, frames = tokens.shape[:2]
         normed = self.adaln_norm(tokens)
         encoding: Tensor | None = None

@@ -8,6 +8,7 @@ confidence, or returns the fused feature map when ``feature_only`` (the track he
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 
 import torch
 import torch.nn.functional as F
@@ -16,9 +17,24 @@ from torch import Tensor, nn
 from gpa_adapt.backbone.config import DPTHeadConfig
 from gpa_adapt.errors import ConfigError
 
-__all__ = ["DPTHead", "FeatureFusionBlock", "ResidualConvUnit", "uv_position_embedding"]
+__all__ = ["DPTHead", "FeatureFusionBlock", "ResidualConvUnit", "require_layer", "uv_position_embedding"]
 
 _HIDDEN_OUT_CHANNELS = 32
+
+
+def require_layer(tokens_list: Sequence[Tensor | None], layer: int, reader: str) -> Tensor:
+    """Entry ``layer`` of an aggregator output list; a clear error if it was not kept (``None``)."""
+    if not -len(tokens_list) <= layer < len(tokens_list):
+        raise ConfigError(
+            f"{reader} reads aggregator layer {layer}, but the aggregator has {len(tokens_list)} layers"
+        )
+    tokens = tokens_list[layer]
+    if tokens is None:
+        raise ConfigError(
+            f"{reader} reads aggregator layer {layer}, which was not kept; include it in keep_layers "
+            "(VGGT.head_layers() lists the layers the attached heads read)"
+        )
+    return tokens
 
 
 class ResidualConvUnit(nn.Module):
@@ -167,12 +183,18 @@ class DPTHead(nn.Module):
 
     def forward(
         self,
-        aggregated_tokens_list: list[Tensor],
+        aggregated_tokens_list: Sequence[Tensor | None],
         images: Tensor,
         patch_start_idx: int,
         frames_chunk_size: int | None = None,
     ) -> Tensor | tuple[Tensor, Tensor]:
-        """Run the head frame-chunk by frame-chunk (chunking does not change the result)."""
+        """Run the head frame-chunk by frame-chunk (chunking does not change the result).
+
+        ``aggregated_tokens_list`` is indexed by layer number; only the ``intermediate_layer_idx``
+        entries are read (the others may be ``None``).
+        """
+        for layer_idx in self.cfg.intermediate_layer_idx:
+            require_layer(aggregated_tokens_list, layer_idx, "DPT head")
         num_frames = images.shape[1]
         chunk = self.cfg.frames_chunk_size if frames_chunk_size is None else frames_chunk_size
         if not chunk or chunk >= num_frames:
@@ -188,7 +210,12 @@ class DPTHead(nn.Module):
         return torch.cat([p[0] for p in parts], dim=1), torch.cat([p[1] for p in parts], dim=1)
 
     def _forward_frames(
-        self, tokens_list: list[Tensor], images: Tensor, patch_start_idx: int, start: int, end: int
+        self,
+        tokens_list: Sequence[Tensor | None],
+        images: Tensor,
+        patch_start_idx: int,
+        start: int,
+        end: int,
     ) -> Tensor | tuple[Tensor, Tensor]:
         batch, height, width = images.shape[0], images.shape[-2], images.shape[-1]
         frames = end - start
@@ -198,7 +225,7 @@ class DPTHead(nn.Module):
 
         maps = []
         for k, layer_idx in enumerate(self.cfg.intermediate_layer_idx):
-            tokens = tokens_list[layer_idx][:, start:end, patch_start_idx:]
+            tokens = require_layer(tokens_list, layer_idx, "DPT head")[:, start:end, patch_start_idx:]
             tokens = self.norm(tokens.reshape(batch * frames, tokens.shape[-2], tokens.shape[-1]))
             x = tokens.permute(0, 2, 1).reshape(batch * frames, tokens.shape[-1], grid_h, grid_w)
             x = self.projects[k](x)

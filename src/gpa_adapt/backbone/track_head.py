@@ -6,6 +6,8 @@ VGGT checkpoint expects its parameters (``track_head.feature_extractor.*``, ``tr
 
 from __future__ import annotations
 
+from collections.abc import Sequence
+
 from torch import Tensor, nn
 
 from gpa_adapt.backbone.config import TrackHeadConfig
@@ -51,7 +53,7 @@ class TrackHead(nn.Module):
 
     def forward(
         self,
-        aggregated_tokens_list: list[Tensor],
+        aggregated_tokens_list: Sequence[Tensor | None],
         images: Tensor,
         patch_start_idx: int,
         query_points: Tensor,

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import contextlib
+from collections.abc import Collection
 
 import torch
 from torch import Tensor, nn
@@ -29,7 +30,9 @@ class VGGT(nn.Module):
     ``pose_enc_list``, ``depth (B, S, H, W, 1)``, ``depth_conf (B, S, H, W)``,
     ``world_points (B, S, H, W, 3)``, ``world_points_conf``, with query points ``track (B, S, N, 2)``,
     ``vis``, ``conf``, and in eval mode ``images``. Absent heads give no keys. An aggregator whose
-    parameters are all frozen runs without autograd (same values, no graph kept for it).
+    parameters are all frozen runs without autograd (same values, no graph kept for it). The
+    aggregator stores only the layers the heads read (:meth:`head_layers`): 5 of VGGT-1B's 24, which
+    at S = 100 frames of 154x518 is about 6.5 GB of fp32 tokens never kept.
     """
 
     def __init__(self, config: VGGTConfig) -> None:
@@ -58,19 +61,43 @@ class VGGT(nn.Module):
             )
         return images
 
-    def forward_features(self, images: Tensor) -> tuple[list[Tensor], int]:
-        """Aggregator tokens: list of ``(B, S, P, 2*dim)`` per layer and ``patch_start_idx``."""
-        return self.aggregator(self._batched(images))
+    def head_layers(self) -> tuple[int, ...]:
+        """Sorted aggregator layer numbers the attached heads read (from the heads' own configs).
+
+        The camera head reads the last layer; each DPT head (depth, point, the track head's feature
+        extractor) its ``intermediate_layer_idx``. No heads: ``()``.
+        """
+        depth = self.config.aggregator.depth
+        layers: set[int] = set()
+        if self.camera_head is not None:
+            layers.add(depth - 1)
+        dpts = [self.depth_head, self.point_head]
+        if self.track_head is not None:
+            dpts.append(self.track_head.feature_extractor)
+        for head in dpts:
+            if head is not None:
+                layers.update(int(i) % depth for i in head.cfg.intermediate_layer_idx)
+        return tuple(sorted(layers))
+
+    def forward_features(
+        self, images: Tensor, keep_layers: Collection[int] | None = None
+    ) -> tuple[list[Tensor | None], int]:
+        """Aggregator tokens: one ``(B, S, P, 2*dim)`` entry per layer and ``patch_start_idx``.
+
+        Every layer by default; with ``keep_layers`` (e.g. :meth:`head_layers`) only those are stored
+        and the others are ``None`` (same list length, same values for the kept layers).
+        """
+        return self.aggregator(self._batched(images), keep_layers)
 
     def forward(self, images: Tensor, query_points: Tensor | None = None) -> dict[str, Tensor | list[Tensor]]:
         """Run the aggregator and every present head; ``query_points (B, N, 2)`` or ``(N, 2)`` pixels."""
         images = self._batched(images)
         frozen = not any(p.requires_grad for p in self.aggregator.parameters())
         with torch.no_grad() if frozen else contextlib.nullcontext():  # a frozen backbone builds no graph
-            tokens_list, patch_start_idx = self.aggregator(images)
+            tokens_list, patch_start_idx = self.aggregator(images, self.head_layers())
         predictions: dict[str, Tensor | list[Tensor]] = {}
         with _autocast_off(images.device):
-            heads_input = [t.float() for t in tokens_list]
+            heads_input = [None if t is None else t.float() for t in tokens_list]
             if self.camera_head is not None:
                 pose_enc_list = self.camera_head(heads_input)
                 predictions["pose_enc"] = pose_enc_list[-1]
