@@ -141,6 +141,30 @@ def _cmd_export(args: argparse.Namespace) -> int:
 
 
 def _cmd_plan(args: argparse.Namespace) -> int:
+    if args.inference:
+        from gpa_adapt.backbone import VGGTConfig
+        from gpa_adapt.plan_inference import inference_plan_report, parse_memory
+
+        by_window = args.window is not None and not args.max_window and args.memory is None
+        by_memory = args.window is None and args.max_window and args.memory is not None
+        if not (by_window or by_memory):
+            raise ConfigError("plan --inference needs --window N, or --max-window with --memory SIZE")
+        heads = [h for h in args.heads.split(",") if h and h != "none"]
+        config = VGGTConfig.preset(args.preset or "vggt-1b").with_heads(heads)
+        memory = parse_memory(args.memory) if args.memory is not None else None
+        print(
+            inference_plan_report(
+                config,
+                args.size,
+                args.precision,
+                window=args.window,
+                memory_bytes=memory,
+                keep_all_layers=args.all_layers,
+            )
+        )
+        return 0
+    if not args.recipe:
+        raise ConfigError("plan needs --recipe R (a training step) or --inference (a no-grad window)")
     from gpa_adapt.plan import plan_recipe
 
     print(plan_recipe(_recipe(args), preset=args.preset).format())
@@ -284,10 +308,34 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--name", default="00", help="sequence name (default 00)")
     p.set_defaults(handler=_cmd_synth)
 
-    p = sub.add_parser("plan", help="predicted memory of a recipe's training step")
-    _recipe_args(p)
+    p = sub.add_parser("plan", help="predicted memory of a recipe's training step or of inference")
+    _recipe_args(p, required=False)
     p.add_argument(
-        "--preset", help="plan for a named architecture (vggt-1b, tiny) instead of backbone.source"
+        "--preset",
+        help="plan for a named architecture (vggt-1b, tiny) instead of backbone.source "
+        "(--inference: default vggt-1b)",
+    )
+    p.add_argument("--inference", action="store_true", help="plan one no-grad inference window instead")
+    p.add_argument("--window", type=int, help="--inference: frames per window")
+    p.add_argument(
+        "--max-window", action="store_true", help="--inference: print the longest window that fits --memory"
+    )
+    p.add_argument("--memory", help="--inference --max-window: budget such as 80GiB, 24GB or 512MiB")
+    p.add_argument(
+        "--size", type=parse_size, default=(154, 518), help="--inference: HEIGHTxWIDTH (default 154x518)"
+    )
+    p.add_argument(
+        "--precision", default="bf16", help="--inference: bf16 (bf16-mixed autocast, default) or fp32"
+    )
+    p.add_argument(
+        "--heads",
+        default="camera,depth",
+        help="--inference: comma-separated heads (default camera,depth; 'none' for the aggregator only)",
+    )
+    p.add_argument(
+        "--all-layers",
+        action="store_true",
+        help="--inference: plan keeping every aggregator layer (the path before the lean one)",
     )
     p.set_defaults(handler=_cmd_plan)
 

@@ -1,7 +1,9 @@
 """Analytic memory plan of one training step (parameters, gradients, optimizer state, activations).
 
 ``plan_memory(config, ["aggregator.global_blocks.*", "camera_head*"], window=10, image_hw=(154, 518),
-checkpointing=True)`` answers "will this recipe fit on my GPU?" without allocating anything.
+checkpointing=True)`` answers "will this recipe fit on my GPU?" without allocating anything. The
+inference counterpart (``plan_inference_memory``, ``max_inference_window``, ``parse_memory``) lives
+in :mod:`gpa_adapt.plan_inference` and is re-exported here.
 
 Model of a step (what autograd keeps; verified against measured peaks in ``tests/test_plan.py`` and
 ``benchmarks/gpu_check.py``):
@@ -36,9 +38,25 @@ import torch
 from gpa_adapt.adapt.params import trainable_parameters
 from gpa_adapt.backbone.config import DPTHeadConfig, VGGTConfig
 from gpa_adapt.errors import ConfigError
+from gpa_adapt.plan_inference import (
+    InferencePlan,
+    max_inference_window,
+    parse_memory,
+    plan_inference_memory,
+)
 from gpa_adapt.recipe import Recipe
 
-__all__ = ["MemoryPlan", "block_activation_bytes", "dpt_activation_bytes", "plan_memory", "plan_recipe"]
+__all__ = [
+    "InferencePlan",
+    "MemoryPlan",
+    "block_activation_bytes",
+    "dpt_activation_bytes",
+    "max_inference_window",
+    "parse_memory",
+    "plan_inference_memory",
+    "plan_memory",
+    "plan_recipe",
+]
 
 PRECISIONS = ("bf16-mixed", "16-mixed", "32-true")
 OPTIMIZERS = {"adamw": 2, "adam": 2, "sgd": 0, "sgd-momentum": 1}
