@@ -31,6 +31,7 @@ BENCHMARKS = [
     ("loss", "GPA loss: batched over pairs vs per-pair loop (speed-up)"),
     ("data", "data loader windows/s vs 0 workers"),
     ("inference", "chained inference peak RSS, long / short sequence (flat = 1)"),
+    ("inference_memory", "no-grad peak of the lean path / every layer kept (lower is better)"),
     ("load_memory", "checkpoint loading peak RSS / file size"),
     ("synth", "synthetic renderer"),
     ("checkpointing", "activation checkpointing: memory x / time x vs off"),

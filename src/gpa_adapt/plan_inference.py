@@ -13,9 +13,10 @@ Model (checked against profiler-counted CPU peaks in ``tests/test_plan_inference
   precisions) of the layers the heads read (:meth:`VGGT.head_layers`), or all ``depth`` with
   ``keep_all_layers=True`` (the behaviour before the lean path).
 * the largest transient, whichever is larger: (a) the last global block's working set on all
-  ``S * P`` tokens while the earlier kept layers are stored (see :func:`block_inference_bytes`),
-  or (b) a DPT head on one frame chunk (``frames_chunk_size``, see :func:`dpt_inference_bytes`)
-  while every kept layer and the outputs of the heads are stored.
+  ``S * P`` tokens while the earlier kept layers are stored (see :func:`block_inference_bytes`;
+  or a DINOv2 block plus the normalised images, if larger), or (b) a DPT head on one frame chunk
+  (``frames_chunk_size``, see :func:`dpt_inference_bytes`) while every kept layer and the outputs
+  of the heads are stored.
 
 ``peak = weights + inputs + max(aggregator stage, heads stage)``; ``working_set`` is the part above
 weights and inputs, the number the CPU tests compare with a measured increment.
@@ -292,8 +293,17 @@ def plan_inference_memory(
 
     block = block_inference_bytes(tokens, agg.embed_dim, int(agg.embed_dim * agg.mlp_ratio), mixed=mixed)
     before_last = sum(1 for i in kept if i < agg.depth - 1)
-    aggregator_stage = before_last * layer_bytes + block
-    breakdown = {"global block working set": block, "kept layers before the last": before_last * layer_bytes}
+    dino = agg.patch_embed
+    dino_tokens = frames * (1 + dino.num_register_tokens + grid[0] * grid[1])
+    embed_stage = inputs + block_inference_bytes(  # normalised images + a DINOv2 block
+        dino_tokens, dino.embed_dim, int(dino.embed_dim * dino.mlp_ratio), mixed=mixed
+    )
+    aggregator_stage = max(before_last * layer_bytes + block, embed_stage)
+    breakdown = {
+        "global block working set": block,
+        "kept layers before the last": before_last * layer_bytes,
+        "embedder stage": embed_stage,
+    }
 
     heads_stage = len(kept) * layer_bytes
     outputs = 0

@@ -155,9 +155,9 @@ class Aggregator(nn.Module):
                     tokens = self._run(blocks[layer], tokens, kind_positions)
                     if layer in keep:  # an unkept output is freed by the next block
                         kept[kind].append(tokens.reshape(batch, frames, num_tokens, dim))
-            kept_layers = [layer for layer in layers if layer in keep]
-            for layer, f, g in zip(kept_layers, kept["frame"], kept["global"], strict=True):
-                outputs[layer] = torch.cat([f, g], dim=-1)
+            # no loop variable may outlive the step: it would pin a (B, S, P, dim) tensor
+            for j, layer in enumerate(layer for layer in layers if layer in keep):
+                outputs[layer] = torch.cat([kept["frame"][j], kept["global"][j]], dim=-1)
         return outputs, self.patch_start_idx
 
     def _keep_set(self, keep_layers: Collection[int] | None) -> set[int]:
