@@ -6,6 +6,10 @@ fp32 eval/no-grad forward on ``B x S x 3 x H x W`` images, and reports the analy
 ``824x1024 @ 1024x4096`` fp32 ``torch.matmul`` measured in the same process (mean over 2 s loops
 just before and after the model run, so both see the same machine load).
 
+A second table profiles one forward by part (forward hooks with ``time.perf_counter``; CPU work is
+synchronous): the DINOv2 embedder, the frame and global blocks split into LayerNorms, qkv, QK-norm,
+RoPE, SDPA, proj, MLP, LayerScale and the rest (residual adds, reshapes), and the heads.
+
     python benchmarks/backbone.py            # VGGT-1B, B=1, S=2, 154x518 (about 1-2 min on CPU)
     python benchmarks/backbone.py --quick    # same width, depth 4 (seconds)
 """
@@ -94,6 +98,111 @@ def vggt_forward_flops(
     return flops
 
 
+_BLOCK_PARTS = {
+    "norm1": "LayerNorm",
+    "norm2": "LayerNorm",
+    "attn.qkv": "qkv linear",
+    "attn.q_norm": "QK-norm",
+    "attn.k_norm": "QK-norm",
+    "attn.proj": "proj linear",
+    "mlp": "MLP",
+    "ls1": "LayerScale",
+    "ls2": "LayerScale",
+}
+
+
+class PartProfile:
+    """Seconds spent per part of ``VGGT.forward``, collected by forward hooks (CPU, synchronous)."""
+
+    def __init__(self, model: torch.nn.Module) -> None:
+        self.seconds: dict[str, float] = {}
+        self._handles: list = []
+        self._restore: list = []
+        agg = model.aggregator
+        self._watch(agg.patch_embed, "embed (DINOv2)")
+        for kind, blocks in (("frame", agg.frame_blocks), ("global", agg.global_blocks)):
+            for block in blocks:
+                self._watch(block, f"{kind} blocks")
+                for name, part in _BLOCK_PARTS.items():
+                    self._watch(block.get_submodule(name), f"{kind}: {part}")
+                self._wrap_attention(block.attn, kind)
+        for name in ("camera_head", "depth_head", "point_head"):
+            head = getattr(model, name, None)
+            if head is not None:
+                self._watch(head, name.replace("_", " "))
+
+    def _add(self, key: str, seconds: float) -> None:
+        self.seconds[key] = self.seconds.get(key, 0.0) + seconds
+
+    def _watch(self, module: torch.nn.Module, key: str) -> None:
+        starts: list[float] = []
+        self._handles.append(module.register_forward_pre_hook(lambda *_: starts.append(time.perf_counter())))
+        self._handles.append(
+            module.register_forward_hook(lambda *_: self._add(key, time.perf_counter() - starts.pop()))
+        )
+
+    def _wrap_attention(self, attn: torch.nn.Module, kind: str) -> None:
+        rope, sdpa = attn.rope, attn.attention_fn
+
+        def timed_sdpa(q, k, v):
+            start = time.perf_counter()
+            out = sdpa(q, k, v)
+            self._add(f"{kind}: SDPA", time.perf_counter() - start)
+            return out
+
+        attn.attention_fn = timed_sdpa
+        self._restore.append((attn, "attention_fn", sdpa))
+        if rope is not None:
+
+            class _TimedRope(torch.nn.Module):
+                def forward(inner, x, positions):  # noqa: N805
+                    start = time.perf_counter()
+                    out = rope(x, positions)
+                    self._add(f"{kind}: RoPE", time.perf_counter() - start)
+                    return out
+
+            attn.rope = _TimedRope()
+            self._restore.append((attn, "rope", rope))
+
+    def remove(self) -> None:
+        for handle in self._handles:
+            handle.remove()
+        for module, name, value in self._restore:
+            setattr(module, name, value)
+
+    def table(self, total: float) -> list[tuple[str, float]]:
+        """``(part, seconds)`` rows; ``... other`` is a block group's time outside the listed parts."""
+        rows = []
+        for key in ("embed (DINOv2)",):
+            rows.append((key, self.seconds.get(key, 0.0)))
+        for kind in ("frame", "global"):
+            group = self.seconds.get(f"{kind} blocks", 0.0)
+            rows.append((f"{kind} blocks", group))
+            parts = sorted(
+                ((k, v) for k, v in self.seconds.items() if k.startswith(f"{kind}: ")), key=lambda kv: -kv[1]
+            )
+            rows += [(f"  {k}", v) for k, v in parts]
+            rows.append((f"  {kind}: other (residual adds, reshapes)", group - sum(v for _, v in parts)))
+        for key in ("camera head", "depth head", "point head"):
+            if key in self.seconds:
+                rows.append((key, self.seconds[key]))
+        rows.append(("rest of forward", total - sum(v for k, v in rows if not k.startswith("  "))))
+        return rows
+
+
+def profile_forward(model: torch.nn.Module, images: torch.Tensor) -> list[tuple[str, float]]:
+    """One profiled no-grad forward: per-part seconds (see :class:`PartProfile`)."""
+    profile = PartProfile(model)
+    try:
+        with torch.no_grad():
+            start = time.perf_counter()
+            model(images)
+            total = time.perf_counter() - start
+    finally:
+        profile.remove()
+    return [*profile.table(total), ("total (profiled run)", total)]
+
+
 def _time(fn, repeats: int) -> float:
     """Best wall time of ``repeats`` calls after one warm-up call."""
     fn()
@@ -134,8 +243,10 @@ def main(argv: list[str] | None = None) -> list[dict]:
     parser.add_argument("--height", type=int, default=154)
     parser.add_argument("--width", type=int, default=518)
     parser.add_argument("--repeats", type=int, default=None)
+    parser.add_argument("--threads", type=int, default=torch.get_num_threads())
     args = parser.parse_args(argv)
     repeats = args.repeats or (3 if args.quick else 1)
+    torch.set_num_threads(args.threads)
 
     torch.manual_seed(0)
     config = _config(args.quick)
@@ -173,6 +284,12 @@ def main(argv: list[str] | None = None) -> list[dict]:
             f"{row['name']:<58} {row['seconds']:>9.4f} {row['gflop']:>9.1f} {row['gflop_per_s']:>9.1f} "
             f"{row['ratio']:>6.2f}"
         )
+    parts = profile_forward(model, images)
+    total = parts[-1][1]
+    print(f"\n{'part (one profiled forward)':<46} {'s':>8} {'share':>6}")
+    for name, seconds in parts:
+        print(f"{name:<46} {seconds:>8.3f} {seconds / total:>6.1%}")
+        rows.append({"name": f"profile {name.strip()}", "seconds": seconds, "share": seconds / total})
     return rows
 
 

@@ -15,8 +15,13 @@ by :func:`gpa_adapt.plan_inference.measured_peak_bytes` (profiler allocation eve
 plan's ``working_set``. ``lean / all`` is the ratio to ``all, unchunked``; outputs are compared
 exactly (``torch.equal``) against both full paths.
 
-    python benchmarks/inference_memory.py            # S = 10, 50, 100 (about 2-3 min)
+    python benchmarks/inference_memory.py            # S = 10, 50, 100 (about 1 min)
     python benchmarks/inference_memory.py --quick    # S = 10, 20 (seconds)
+
+A second table (plan only, nothing allocated) puts :func:`plan_inference_memory` for VGGT-1B at
+518x518, bf16 autocast, next to the aggregator memory table VGGT publishes for an H100 (10 / 100 /
+200 frames: 3.63 / 21.15 / 40.63 GB): the aggregator alone with every layer kept (the published
+setting), and this package's lean camera + depth forward.
 """
 
 from __future__ import annotations
@@ -59,6 +64,44 @@ def _equal(a: dict, b: dict) -> bool:
 
 def _max_diff(a: dict, b: dict) -> float:
     return max(float((a[k] - b[k]).abs().max()) for k in ("pose_enc", "depth", "depth_conf"))
+
+
+PUBLISHED_GB = {10: 3.63, 100: 21.15, 200: 40.63}
+"""VGGT's published aggregator peak on an H100, bf16, 518x518 input (GB)."""
+
+
+def published_rows() -> list[dict]:
+    """Plan for VGGT-1B at 518x518 bf16 next to the published aggregator table (no allocation)."""
+    vggt = VGGTConfig.preset("vggt-1b")
+    rows = []
+    for frames, published in PUBLISHED_GB.items():
+        agg_only = plan_inference_memory(
+            vggt.with_heads(()), frames, (518, 518), "bf16", keep_all_layers=True
+        )
+        lean = plan_inference_memory(vggt.with_heads(("camera", "depth")), frames, (518, 518), "bf16")
+        rows.append(
+            {
+                "case": f"vggt-1b S={frames} 518x518 bf16 (plan)",
+                "published_gb": published,
+                "plan_aggregator_all_layers_gb": agg_only.peak / 1e9,
+                "plan_over_published_ratio": agg_only.peak / 1e9 / published,
+                "plan_lean_camera_depth_gb": lean.peak / 1e9,
+                "weights_gb": agg_only.weights / 1e9,
+                "layers_gb": agg_only.kept_outputs / 1e9,
+            }
+        )
+    print("\nVGGT-1B at 518x518, bf16 autocast: plan vs the published aggregator table (H100), GB")
+    print(
+        f"{'frames':>6}{'published':>11}{'plan, agg. all layers':>23}{'(weights':>10}{'layers)':>9}"
+        f"{'plan/published':>16}{'plan, lean cam+depth':>22}"
+    )
+    for frames, r in zip(PUBLISHED_GB, rows, strict=True):
+        print(
+            f"{frames:>6}{r['published_gb']:>11.2f}{r['plan_aggregator_all_layers_gb']:>23.2f}"
+            f"{r['weights_gb']:>10.2f}{r['layers_gb']:>9.2f}{r['plan_over_published_ratio']:>16.2f}"
+            f"{r['plan_lean_camera_depth_gb']:>22.2f}"
+        )
+    return rows
 
 
 def main(argv: list[str] | None = None) -> list[dict]:
@@ -125,7 +168,7 @@ def main(argv: list[str] | None = None) -> list[dict]:
             f"{r['lean_mb']:>8.1f} /{r['plan_lean_mb']:>6.1f}"
             f"{r['lean_over_all_ratio']:>10.2f}{r['lean_over_chunk8_ratio']:>10.2f}  {same}"
         )
-    return rows
+    return rows + published_rows()
 
 
 if __name__ == "__main__":

@@ -140,3 +140,42 @@ def test_training_with_grad_still_works_and_gradients_equal_the_full_path():
         assert torch.equal(lean[name], reference[name]), name
     _, stored = _stored_layers(model, images)
     assert stored == [1, 2, 4, 5]
+
+
+def _rope_by_halves(x: torch.Tensor, positions: torch.Tensor, base: float = 100.0) -> torch.Tensor:
+    """The textbook form: rotate-half on the row half and on the column half separately."""
+
+    def rotate(part: torch.Tensor, pos: torch.Tensor) -> torch.Tensor:
+        dim = part.shape[-1]
+        inv_freq = 1.0 / (base ** (torch.arange(0, dim, 2).float() / dim))
+        angles = pos.to(torch.float32)[..., None] * inv_freq
+        angles = torch.cat([angles, angles], dim=-1)[:, None]
+        first, second = part.chunk(2, dim=-1)
+        rotated = torch.cat([-second, first], dim=-1)
+        return part * angles.cos().to(part.dtype) + rotated * angles.sin().to(part.dtype)
+
+    half = x.shape[-1] // 2
+    return torch.cat([rotate(x[..., :half], positions[..., 0]), rotate(x[..., half:], positions[..., 1])], -1)
+
+
+@pytest.mark.parametrize("dtype", [torch.float32, torch.bfloat16])
+def test_rope_one_pass_with_cached_tables_is_bit_identical_to_rotating_halves(dtype):
+    from gpa_adapt.backbone.rope import RotaryPositionEmbedding2D, patch_positions
+
+    rope = RotaryPositionEmbedding2D(100.0)
+    positions = patch_positions(3, 5, 5)[None]
+    qkv = torch.randn(2, positions.shape[1], 3, 4, 16, dtype=dtype).permute(2, 0, 3, 1, 4)
+    q, k = qkv[0], qkv[1]  # non-contiguous views, as in Attention
+    first = rope(q, positions)
+    assert len(rope._tables) == 1
+    second = rope(k, positions)  # reuses the tables
+    assert len(rope._tables) == 1
+    assert torch.equal(first, _rope_by_halves(q, positions))
+    assert torch.equal(second, _rope_by_halves(k, positions))
+    other = positions.repeat(1, 2, 1)
+    assert torch.equal(rope(q.repeat(1, 1, 2, 1), other), _rope_by_halves(q.repeat(1, 1, 2, 1), other))
+    del positions, other
+    import gc
+
+    gc.collect()
+    assert rope._tables == {}  # entries die with their positions tensors
