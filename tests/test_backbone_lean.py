@@ -179,3 +179,26 @@ def test_rope_one_pass_with_cached_tables_is_bit_identical_to_rotating_halves(dt
 
     gc.collect()
     assert rope._tables == {}  # entries die with their positions tensors
+
+
+@pytest.mark.parametrize(("channels", "height", "width"), [(128, 22, 74), (16, 7, 9)])
+def test_separable_uv_embedding_is_bit_identical_to_the_full_grid(channels, height, width):
+    import math
+
+    from gpa_adapt.backbone.dpt import uv_position_embedding
+
+    aspect = width / height
+    span_x, span_y = aspect / math.sqrt(aspect**2 + 1), 1 / math.sqrt(aspect**2 + 1)
+    u = torch.linspace(-span_x * (width - 1) / width, span_x * (width - 1) / width, width)
+    v = torch.linspace(-span_y * (height - 1) / height, span_y * (height - 1) / height, height)
+    grid_v, grid_u = torch.meshgrid(v, u, indexing="ij")
+    omega = 1.0 / 100.0 ** (torch.arange(channels // 4, dtype=torch.float64) / (channels / 4))
+
+    def sincos(pos):
+        angles = pos.reshape(-1).double()[:, None] * omega[None]
+        return torch.cat([angles.sin(), angles.cos()], dim=1).float()
+
+    full = torch.cat([sincos(grid_u), sincos(grid_v)], dim=-1).reshape(height, width, channels)
+    ours = uv_position_embedding(channels, height, width, aspect, torch.float32, torch.device("cpu"))
+    assert ours.shape == (1, channels, height, width)
+    assert torch.equal(ours, full.permute(2, 0, 1)[None])

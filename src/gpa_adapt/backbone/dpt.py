@@ -100,9 +100,11 @@ def uv_position_embedding(
     v = torch.linspace(
         -span_y * (height - 1) / height, span_y * (height - 1) / height, height, dtype=dtype, device=device
     )
-    grid_v, grid_u = torch.meshgrid(v, u, indexing="ij")
-    emb = torch.cat([_sincos_1d(channels // 2, grid_u), _sincos_1d(channels // 2, grid_v)], dim=-1)
-    return emb.reshape(height, width, channels).permute(2, 0, 1)[None]
+    # separable: the u half depends on the column only, the v half on the row only, so the sines
+    # are taken of width + height values instead of width * height (same values, bit for bit)
+    emb_u = _sincos_1d(channels // 2, u).T[:, None, :].expand(-1, height, -1)  # (C/2, H, W)
+    emb_v = _sincos_1d(channels // 2, v).T[:, :, None].expand(-1, -1, width)
+    return torch.cat([emb_u, emb_v], dim=0)[None]
 
 
 def _activate_value(x: Tensor, name: str) -> Tensor:
