@@ -1,7 +1,9 @@
 #!/usr/bin/env bash
 # Prepared one-call GPU check (H100 / H200, at most ~8 minutes): VGGT-1B random weights,
-# windowed inference FPS at 518x154 and 518x518 (bf16, with / without token merging) and
-# training-step time + peak memory for heads / heads+global / full, next to the memory plan.
+# windowed inference FPS and peak memory at 518x154 for S = 10 / 100 / 200 and 518x518 for S = 10
+# (bf16, with / without token merging) next to the inference plan, and training-step time + peak
+# memory for heads / heads+global / full and the kitti recipe's own step, next to the memory plan.
+# Logic check without a GPU: python benchmarks/gpu_check.py --device cpu --smoke
 #   bash benchmarks/gpu.sh            # log and JSON go to $OUT if set, else ./gpu-check-logs
 set -euo pipefail
 export PYTHONUNBUFFERED=1

@@ -1,15 +1,20 @@
 """One-shot GPU check: VGGT-1B (random weights) inference FPS and training-step time / peak memory.
 
-* Inference: windows of ``S = 10`` frames at 518x154 and 518x518 (W x H), bf16 autocast, with and
-  without token merging; FPS = frames per second after warm-up (``torch.cuda.synchronize``).
+* Inference: windows of ``S = 10, 100, 200`` frames at 518x154 and ``S = 10`` at 518x518 (W x H),
+  bf16 autocast, with and without token merging; FPS = frames per second after warm-up
+  (``torch.cuda.synchronize``); peak = ``torch.cuda.max_memory_allocated`` of the timed windows,
+  next to :func:`gpa_adapt.plan_inference.plan_inference_memory`'s peak (which models the unmerged
+  lean path; merging shrinks attention, not the stored layers).
 * Training: one AdamW(fused) step on camera + depth heads, heads + global blocks, and everything
-  (with and without activation checkpointing), loss = the GPA objective (``GPALoss``) on the
+  (with and without activation checkpointing), and the ``kitti`` recipe's own step (its trainable
+  set, window, size, precision and checkpointing), loss = the GPA objective (``GPALoss``) on the
   network's own depth / poses / intrinsics (a depth + pose surrogate if it is unavailable; the
   table says which). Peak = ``torch.cuda.max_memory_allocated`` of the steady-state step, printed
-  next to :func:`gpa_adapt.plan.plan_memory`'s ``peak``.
+  next to :func:`gpa_adapt.plan.plan_memory`'s ``peak`` (``gpa-adapt plan --recipe kitti --preset
+  vggt-1b`` for the recipe row).
 
     python benchmarks/gpu_check.py                         # CUDA, VGGT-1B (a few minutes on an H100)
-    python benchmarks/gpu_check.py --device cpu --quick    # tiny preset, logic check on CPU
+    python benchmarks/gpu_check.py --device cpu --smoke    # tiny preset, logic check on CPU (seconds)
 """
 
 from __future__ import annotations
@@ -22,9 +27,11 @@ from pathlib import Path
 
 import torch
 
+from gpa_adapt.adapt.params import trainable_parameters
 from gpa_adapt.backbone import VGGTConfig, build_vggt, pose_encoding_to_extri_intri
 from gpa_adapt.backbone.merging import enable_token_merging
-from gpa_adapt.plan import _matches, plan_memory
+from gpa_adapt.plan import plan_inference_memory, plan_memory
+from gpa_adapt.recipe import load_recipe
 
 HEADS = ["camera_head*", "depth_head*"]
 TRAINABLE_SETS = {
@@ -104,10 +111,12 @@ def step_loss(model, images, loss_fn, se3_inverse) -> torch.Tensor:
     return loss_fn(batch).total
 
 
-def training_step(model, device, hw, frames, trainable, checkpointing, bf16, steps) -> dict:
+def training_step(model, device, hw, frames, trainable, checkpointing, bf16, steps, frozen=()) -> dict:
     """Steady-state time and peak memory of a step (after one warm-up step that creates the states)."""
+    names = [name for name, _ in model.named_parameters()]
+    chosen = trainable_parameters(names, trainable, frozen) - {"aggregator.patch_embed.mask_token"}
     for name, p in model.named_parameters():
-        p.requires_grad_(_matches(name, trainable) and name != "aggregator.patch_embed.mask_token")
+        p.requires_grad_(name in chosen)
     model.train()
     model.aggregator.gradient_checkpointing = checkpointing
     params = [p for p in model.parameters() if p.requires_grad]
@@ -142,68 +151,141 @@ def training_step(model, device, hw, frames, trainable, checkpointing, bf16, ste
     return result
 
 
+def _reset_grad_flags(model) -> None:
+    for p in model.parameters():
+        p.requires_grad_(True)
+
+
 def main(argv: list[str] | None = None) -> list[dict]:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--device", default="cuda")
-    parser.add_argument("--quick", action="store_true", help="tiny preset and tiny images (logic check)")
+    parser.add_argument(
+        "--smoke", "--quick", action="store_true", help="tiny preset and tiny images (logic check)"
+    )
     parser.add_argument("--out", default=None, help="write the rows as JSON here")
     args = parser.parse_args(argv)
     device = torch.device(args.device)
+    if device.type == "cpu":
+        torch.set_num_threads(1)  # a logic check; more threads only add contention on a shared CPU
     bf16 = device.type == "cuda"
-    if args.quick:
+    precision = "bf16-mixed" if bf16 else "32-true"
+    recipe = load_recipe("kitti")
+    if args.smoke:
         config = VGGTConfig.preset("tiny").with_heads(["camera", "depth"])
-        sizes, frames, iters, steps = [(28, 42), (42, 42)], 4, 2, 1
+        inference = [((28, 42), 2), ((28, 42), 6), ((42, 42), 2)]
+        frames, iters, steps, train_hw = 4, 1, 1, (28, 42)
+        recipe_window, recipe_hw = 4, (28, 42)
     else:
         config = VGGTConfig.preset("vggt-1b").with_heads(["camera", "depth"])
-        sizes, frames, iters, steps = [(154, 518), (518, 518)], 10, 5, 2
+        inference = [((154, 518), 10), ((154, 518), 100), ((154, 518), 200), ((518, 518), 10)]
+        frames, iters, steps, train_hw = 10, 3, 2, (154, 518)
+        recipe_window, recipe_hw = int(recipe.data.window), tuple(int(v) for v in recipe.data.resize)
     torch.manual_seed(0)
     with torch.device(device):
         model = build_vggt(config).eval()
     rows: list[dict] = []
-    for hw in sizes:
+    for hw, window in inference:
+        plan = plan_inference_memory(config, window, hw, "bf16" if bf16 else "fp32")
         for merging in (False, True):
-            r = inference_fps(model, device, hw, frames, merging, bf16, iters)
-            rows.append({"kind": "inference", "image": f"{hw[1]}x{hw[0]}", "merging": merging, **r})
-            print(f"inference {hw[1]}x{hw[0]} merging={merging}: {r['fps']:.1f} FPS", flush=True)
-    precision = "bf16-mixed" if bf16 else "32-true"
-    train_hw = sizes[0]
-    for name, trainable in TRAINABLE_SETS.items():
-        for checkpointing in (False, True) if name == "full" else (False,):
-            r = training_step(model, device, train_hw, frames, trainable, checkpointing, bf16, steps)
-            plan = plan_memory(
-                config,
-                trainable,
-                window=frames,
-                image_hw=train_hw,
-                precision=precision,
-                checkpointing=checkpointing,
-            )
+            try:
+                r = inference_fps(model, device, hw, window, merging, bf16, iters)
+            except torch.OutOfMemoryError:
+                r = {"fps": float("nan"), "window_s": float("nan"), "peak_bytes": None}
+            if device.type == "cuda":
+                torch.cuda.empty_cache()
             rows.append(
                 {
-                    "kind": "train",
-                    "trainable": name,
-                    "checkpointing": checkpointing,
-                    "image": f"{train_hw[1]}x{train_hw[0]}",
+                    "kind": "inference",
+                    "image": f"{hw[1]}x{hw[0]}",
+                    "frames": window,
+                    "merging": merging,
                     **r,
                     "plan_peak_bytes": plan.peak,
-                    "plan_total_bytes": plan.total,
                 }
             )
-            print(f"train {name} ckpt={checkpointing}: {r['step_s']:.3f} s ({r['loss']})", flush=True)
+            print(f"inference {hw[1]}x{hw[0]} S={window} merging={merging}: {r['fps']:.1f} FPS", flush=True)
+    cases = [(name, trainable, False) for name, trainable in TRAINABLE_SETS.items()]
+    cases.append(("full", TRAINABLE_SETS["full"], True))
+    for name, trainable, checkpointing in cases:
+        r = training_step(model, device, train_hw, frames, trainable, checkpointing, bf16, steps)
+        plan = plan_memory(
+            config,
+            trainable,
+            window=frames,
+            image_hw=train_hw,
+            precision=precision,
+            checkpointing=checkpointing,
+        )
+        rows.append(
+            {
+                "kind": "train",
+                "trainable": name,
+                "checkpointing": checkpointing,
+                "image": f"{train_hw[1]}x{train_hw[0]}",
+                "frames": frames,
+                **r,
+                "plan_peak_bytes": plan.peak,
+                "plan_total_bytes": plan.total,
+            }
+        )
+        print(f"train {name} ckpt={checkpointing}: {r['step_s']:.3f} s ({r['loss']})", flush=True)
+    # the kitti recipe's own step, planned exactly as `gpa-adapt plan --recipe kitti --preset vggt-1b`
+    kitti = {
+        "trainable": list(recipe.freeze.train),
+        "frozen": list(recipe.freeze.freeze),
+        "checkpointing": bool(recipe.optim.activation_checkpointing),
+    }
+    r = training_step(
+        model,
+        device,
+        recipe_hw,
+        recipe_window,
+        kitti["trainable"],
+        kitti["checkpointing"],
+        bf16,
+        steps,
+        frozen=kitti["frozen"],
+    )
+    plan = plan_memory(
+        config,
+        kitti["trainable"],
+        frozen=kitti["frozen"],
+        window=recipe_window,
+        image_hw=recipe_hw,
+        batch_size=int(recipe.data.batch_size),
+        precision=str(recipe.trainer.precision) if bf16 else "32-true",
+        checkpointing=kitti["checkpointing"],
+    )
+    rows.append(
+        {
+            "kind": "train",
+            "trainable": "kitti recipe",
+            "checkpointing": kitti["checkpointing"],
+            "image": f"{recipe_hw[1]}x{recipe_hw[0]}",
+            "frames": recipe_window,
+            **r,
+            "plan_peak_bytes": plan.peak,
+            "plan_total_bytes": plan.total,
+        }
+    )
+    print(f"train kitti recipe: {r['step_s']:.3f} s ({r['loss']})", flush=True)
+    _reset_grad_flags(model)
     if args.out:
         Path(args.out).write_text(json.dumps(rows, indent=1))
     gib = 2**30
     print(f"\ndevice: {torch.cuda.get_device_name(device) if device.type == 'cuda' else 'cpu'}, {precision}")
-    print(f"{'inference (S=' + str(frames) + ')':<28}{'FPS':>8}{'window s':>10}{'peak GiB':>10}")
+    print(f"{'inference':<28}{'FPS':>8}{'window s':>10}{'peak GiB':>10}{'plan GiB':>10}")
     for r in (r for r in rows if r["kind"] == "inference"):
         peak = f"{r['peak_bytes'] / gib:.2f}" if r["peak_bytes"] else "n/a"
-        label = r["image"] + (" merged" if r["merging"] else "")
-        print(f"{label:<28}{r['fps']:>8.1f}{r['window_s']:>10.3f}{peak:>10}")
-    print(f"{'training step':<28}{'step s':>8}{'peak GiB':>10}{'plan GiB':>10}  loss")
+        label = f"{r['image']} S={r['frames']}" + (" merged" if r["merging"] else "")
+        print(
+            f"{label:<28}{r['fps']:>8.1f}{r['window_s']:>10.3f}{peak:>10}{r['plan_peak_bytes'] / gib:>10.2f}"
+        )
+    print(f"{'training step':<34}{'step s':>8}{'peak GiB':>10}{'plan GiB':>10}  loss")
     for r in (r for r in rows if r["kind"] == "train"):
-        label = f"{r['trainable']}{' +ckpt' if r['checkpointing'] else ''} {r['image']}"
+        label = f"{r['trainable']}{' +ckpt' if r['checkpointing'] else ''} {r['image']} S={r['frames']}"
         peak = f"{r['peak_bytes'] / gib:.2f}" if r["peak_bytes"] else "n/a"
-        print(f"{label:<28}{r['step_s']:>8.3f}{peak:>10}{r['plan_peak_bytes'] / gib:>10.2f}  {r['loss']}")
+        print(f"{label:<34}{r['step_s']:>8.3f}{peak:>10}{r['plan_peak_bytes'] / gib:>10.2f}  {r['loss']}")
     return rows
 
 
