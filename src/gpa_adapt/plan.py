@@ -16,10 +16,10 @@ Model of a step (what autograd keeps; verified against measured peaks in ``tests
   tensors of the input-gradient path (LN inputs, qkv, SDPA q/k/v/out, GELU input); a trainable one
   also keeps the inputs of its linears and LayerScales. With checkpointing a block keeps only its
   input, plus one block's full set while it is recomputed. The DPT heads keep full-resolution maps
-  (dominant at 518x518); the aggregator's per-layer outputs ``(B, S, P, 2*dim)`` are alive at the end
-  of the forward. In ``bf16-mixed`` the CUDA autocast dtypes are assumed (linears and SDPA in bf16,
-  LayerNorms and the residual stream in fp32, heads in fp32) plus bf16 copies of the weights that
-  take part in backward.
+  (dominant at 518x518); the aggregator's outputs ``(B, S, P, 2*dim)`` of the layers the heads read
+  (``VGGTConfig.head_layers``) are alive at the end of the forward. In ``bf16-mixed`` the CUDA
+  autocast dtypes are assumed (linears and SDPA in bf16, LayerNorms and the residual stream in
+  fp32, heads in fp32) plus bf16 copies of the weights that take part in backward.
 
 ``total`` is the sum of the four parts (an upper bound: in a real step the activations are freed
 while the gradients fill up); ``peak`` is ``parameters + optimizer_state + max(activations,
@@ -298,7 +298,8 @@ def plan_memory(
         grad_flow_params += sum(c for n, (c, _) in params.items() if _unit_of(n, config) == unit)
     if recompute:
         breakdown["checkpoint recompute"] = recompute
-    breakdown["aggregator outputs"] = _FP32 * agg.depth * frames * per_frame * 2 * agg.embed_dim
+    kept_layers = len(config.head_layers())  # only the layers the heads read are stored
+    breakdown["aggregator outputs"] = _FP32 * kept_layers * frames * per_frame * 2 * agg.embed_dim
     backbone_grad = first < len(units)
     if config.camera_head is not None and (backbone_grad or "camera_head" in trainable_units):
         cam = config.camera_head

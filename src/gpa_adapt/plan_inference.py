@@ -234,19 +234,6 @@ def measured_peak_bytes(fn: Callable[[], T]) -> tuple[T, int]:
     return result, peak
 
 
-def _head_layers(config: VGGTConfig) -> tuple[int, ...]:
-    """``VGGT.head_layers`` from the config alone (same rule)."""
-    depth = config.aggregator.depth
-    layers = {depth - 1} if config.camera_head is not None else set()
-    dpts = [config.depth_head, config.point_head]
-    if config.track_head is not None:
-        dpts.append(config.track_head.feature_extractor)
-    for head in dpts:
-        if head is not None:
-            layers.update(int(i) % depth for i in head.intermediate_layer_idx)
-    return tuple(sorted(layers))
-
-
 def normalise_precision(precision: str) -> str:
     """``bf16`` / ``bf16-mixed`` -> ``bf16-mixed``; ``fp32`` / ``32`` / ``32-true`` -> ``32-true``."""
     if precision not in _PRECISION_ALIASES:
@@ -286,7 +273,7 @@ def plan_inference_memory(
     frames = batch_size * window
     tokens = frames * (1 + agg.num_register_tokens + grid[0] * grid[1])
     layer_bytes = _FP32 * tokens * 2 * agg.embed_dim
-    kept = tuple(range(agg.depth)) if keep_all_layers else _head_layers(config)
+    kept = tuple(range(agg.depth)) if keep_all_layers else config.head_layers()
     total_params, agg_params = _parameter_counts(config)
     weights = _FP32 * total_params + (2 * agg_params if mixed else 0)
     inputs = _FP32 * frames * 3 * height * width

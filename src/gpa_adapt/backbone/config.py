@@ -173,6 +173,22 @@ class VGGTConfig:
         updates = {f"{h}_head": None for h in self.HEADS if h not in heads}
         return dataclasses.replace(self, **updates)
 
+    def head_layers(self) -> tuple[int, ...]:
+        """Sorted aggregator layer numbers the configured heads read.
+
+        The camera head reads the last layer; each DPT head (depth, point, the track head's feature
+        extractor) its ``intermediate_layer_idx`` (negative indices count from the end). No heads: ``()``.
+        """
+        depth = self.aggregator.depth
+        layers = {depth - 1} if self.camera_head is not None else set()
+        dpts = [self.depth_head, self.point_head]
+        if self.track_head is not None:
+            dpts.append(self.track_head.feature_extractor)
+        for head in dpts:
+            if head is not None:
+                layers.update(int(i) % depth for i in head.intermediate_layer_idx)
+        return tuple(sorted(layers))
+
     @property
     def heads(self) -> tuple[str, ...]:
         """Names of the heads present."""

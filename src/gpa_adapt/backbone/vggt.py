@@ -62,22 +62,12 @@ class VGGT(nn.Module):
         return images
 
     def head_layers(self) -> tuple[int, ...]:
-        """Sorted aggregator layer numbers the attached heads read (from the heads' own configs).
+        """Sorted aggregator layer numbers the attached heads read (:meth:`VGGTConfig.head_layers`).
 
         The camera head reads the last layer; each DPT head (depth, point, the track head's feature
         extractor) its ``intermediate_layer_idx``. No heads: ``()``.
         """
-        depth = self.config.aggregator.depth
-        layers: set[int] = set()
-        if self.camera_head is not None:
-            layers.add(depth - 1)
-        dpts = [self.depth_head, self.point_head]
-        if self.track_head is not None:
-            dpts.append(self.track_head.feature_extractor)
-        for head in dpts:
-            if head is not None:
-                layers.update(int(i) % depth for i in head.cfg.intermediate_layer_idx)
-        return tuple(sorted(layers))
+        return self.config.head_layers()
 
     def forward_features(
         self, images: Tensor, keep_layers: Collection[int] | None = None
