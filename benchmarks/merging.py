@@ -11,6 +11,11 @@ unless a pretrained demo checkpoint is found under ``src/gpa_adapt/assets/`` (th
 
     python benchmarks/merging.py            # 70x210 images, best of 3
     python benchmarks/merging.py --quick    # 42x126 images, best of 2
+    python benchmarks/merging.py --quick --frames 100 200 --peak --only medium   # long windows
+
+``--peak`` adds the aggregator's no-grad peak (tensor bytes alive above weights and images, from
+profiler allocation events; only the last layer kept, so the block working set dominates) with and
+without merging.
 """
 
 from __future__ import annotations
@@ -25,6 +30,7 @@ import torch
 from gpa_adapt.backbone import VGGTConfig, build_vggt
 from gpa_adapt.backbone.config import AggregatorConfig, DinoConfig
 from gpa_adapt.backbone.merging import enable_token_merging
+from gpa_adapt.plan_inference import measured_peak_bytes
 
 ASSETS = Path(__file__).resolve().parents[1] / "src" / "gpa_adapt" / "assets"
 
@@ -72,7 +78,17 @@ def _relative(a: torch.Tensor, b: torch.Tensor) -> float:
     return float((a - b).norm() / b.norm().clamp_min(1e-12))
 
 
-def speed_rows(name: str, model, frames_list, hw, ratio: float, repeats: int) -> list[dict]:
+def _peak(model, images, merging: bool, ratio: float) -> int:
+    last = (len(model.aggregator.global_blocks) - 1,)
+    if not merging:
+        return measured_peak_bytes(lambda: model.aggregator(images, last))[1]
+    with enable_token_merging(model, ratio=ratio):
+        return measured_peak_bytes(lambda: model.aggregator(images, last))[1]
+
+
+def speed_rows(
+    name: str, model, frames_list, hw, ratio: float, repeats: int, peak: bool = False
+) -> list[dict]:
     """One row per ``S``: aggregator time with and without merging, attended fraction, deviation."""
     rows = []
     with torch.no_grad():
@@ -99,6 +115,10 @@ def speed_rows(name: str, model, frames_list, hw, ratio: float, repeats: int) ->
                     "token_dev": _relative(merged[-1], base[-1]),
                 }
             )
+            if peak:
+                rows[-1]["base_peak_mb"] = _peak(model, images, False, ratio) / 1e6
+                rows[-1]["merged_peak_mb"] = _peak(model, images, True, ratio) / 1e6
+                rows[-1]["peak_ratio"] = rows[-1]["merged_peak_mb"] / rows[-1]["base_peak_mb"]
     return rows
 
 
@@ -155,6 +175,9 @@ def main(argv: list[str] | None = None) -> list[dict]:
     parser.add_argument("--quick", action="store_true", help="42x126 images, best of 2")
     parser.add_argument("--ratio", type=float, default=0.5, help="fraction of tokens merged away")
     parser.add_argument("--threads", type=int, default=1, help="torch threads (1: steadier on a shared CPU)")
+    parser.add_argument("--frames", type=int, nargs="+", default=[10, 50, 100], help="window lengths S")
+    parser.add_argument("--peak", action="store_true", help="also measure the no-grad peak memory")
+    parser.add_argument("--only", choices=["tiny", "medium"], help="one network only (no output rows)")
     args = parser.parse_args(argv)
     torch.set_num_threads(args.threads)
     hw = (42, 126) if args.quick else (70, 210)
@@ -162,13 +185,16 @@ def main(argv: list[str] | None = None) -> list[dict]:
     torch.manual_seed(0)
     tiny = build_vggt(VGGTConfig.preset("tiny").with_heads([])).eval()
     medium = build_vggt(medium_config()).eval()
-    rows = speed_rows("tiny", tiny, (10, 50, 100), hw, args.ratio, repeats)
-    rows += speed_rows("medium", medium, (10, 50, 100), hw, args.ratio, repeats)
-    rows.append(deviation_row(hw, args.ratio))
-    try:
-        rows += ate_rows(args.ratio)
-    except Exception as err:  # a demo checkpoint of another format must not sink the benchmark
-        rows.append({"case": "ATE (demo checkpoint)", "error": f"{type(err).__name__}: {err}"})
+    rows = []
+    for name, model in (("tiny", tiny), ("medium", medium)):
+        if args.only in (None, name):
+            rows += speed_rows(name, model, args.frames, hw, args.ratio, repeats, args.peak)
+    if args.only is None:
+        rows.append(deviation_row(hw, args.ratio))
+        try:
+            rows += ate_rows(args.ratio)
+        except Exception as err:  # a demo checkpoint of another format must not sink the benchmark
+            rows.append({"case": "ATE (demo checkpoint)", "error": f"{type(err).__name__}: {err}"})
     print(f"token merging ratio {args.ratio}, images {hw[0]}x{hw[1]}, aggregator forward (no grad)")
     header = (
         ("tokens", 8),
@@ -184,6 +210,11 @@ def main(argv: list[str] | None = None) -> list[dict]:
             print(
                 f"{row['case']:<20}{row['tokens']:>8}{row['attended']:>9}{row['base_s']:>9.3f}"
                 f"{row['merged_s']:>9.3f}{row['ratio']:>9.2f}{row['token_dev']:>11.2e}"
+                + (
+                    f"  peak {row['base_peak_mb']:.1f} -> {row['merged_peak_mb']:.1f} MB"
+                    if "base_peak_mb" in row
+                    else ""
+                )
             )
         elif "pose_dev" in row:
             print(f"{row['case']:<20} pose_enc deviation {row['pose_dev']:.2e}, depth {row['depth_dev']:.2e}")

@@ -202,3 +202,13 @@ def test_separable_uv_embedding_is_bit_identical_to_the_full_grid(channels, heig
     ours = uv_position_embedding(channels, height, width, aspect, torch.float32, torch.device("cpu"))
     assert ours.shape == (1, channels, height, width)
     assert torch.equal(ours, full.permute(2, 0, 1)[None])
+
+
+def test_lean_forward_runs_under_inference_mode():
+    model = _model()
+    images = _images(3)
+    with torch.no_grad():
+        expected = model(images)
+    with torch.inference_mode():
+        out = model(images)
+    assert torch.equal(out["depth"], expected["depth"]) and torch.equal(out["pose_enc"], expected["pose_enc"])

@@ -55,7 +55,8 @@ class RotaryPositionEmbedding2D(nn.Module):
 
     def tables(self, positions: Tensor, head_dim: int, dtype: torch.dtype) -> tuple[Tensor, Tensor]:
         """``(cos, signed_sin)`` of shape ``(batch | 1, 1, tokens, head_dim)`` in ``dtype``."""
-        key = (id(positions), positions._version, head_dim, dtype, positions.device)
+        version = -1 if positions.is_inference() else positions._version  # inference tensors have none
+        key = (id(positions), version, head_dim, dtype, positions.device)
         caching = not torch.compiler.is_compiling()
         if caching:
             hit = self._tables.get(key)
