@@ -2,11 +2,13 @@
 
 from __future__ import annotations
 
+import importlib.util
+from pathlib import Path
+
 import pytest
 import torch
 
 from gpa_adapt.backbone import VGGTConfig, build_vggt
-from gpa_adapt.backbone.config import AggregatorConfig, CameraHeadConfig, DinoConfig, DPTHeadConfig
 from gpa_adapt.backbone.layers import Block
 from gpa_adapt.backbone.rope import RotaryPositionEmbedding2D
 from gpa_adapt.cli import main
@@ -20,20 +22,18 @@ from gpa_adapt.plan_inference import (
 )
 
 
+def _benchmark():
+    """``benchmarks/inference_memory.py``: its medium network is the one measured here."""
+    path = Path(__file__).parents[1] / "benchmarks" / "inference_memory.py"
+    spec = importlib.util.spec_from_file_location("inference_memory_benchmark", path)
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
 def medium_config() -> VGGTConfig:
     """Width 384, VGGT-1B's depth (24) and taps (4, 11, 17, 23), camera + depth heads."""
-    dino = DinoConfig(img_size=70, embed_dim=384, depth=2, num_heads=6)
-    agg = AggregatorConfig(img_size=70, embed_dim=384, depth=24, num_heads=6, patch_embed=dino)
-    dpt = DPTHeadConfig(dim_in=768, features=64, out_channels=(48, 96, 192, 192))
-    return VGGTConfig(
-        img_size=70,
-        embed_dim=384,
-        aggregator=agg,
-        camera_head=CameraHeadConfig(dim_in=768, trunk_depth=1, num_heads=6),
-        depth_head=dpt,
-        point_head=None,
-        track_head=None,
-    )
+    return _benchmark().medium_config()
 
 
 @pytest.fixture(scope="module")
