@@ -212,3 +212,25 @@ def test_lean_forward_runs_under_inference_mode():
     with torch.inference_mode():
         out = model(images)
     assert torch.equal(out["depth"], expected["depth"]) and torch.equal(out["pose_enc"], expected["pose_enc"])
+
+
+def test_model_pickles_after_a_forward_with_cached_rope_tables():
+    import copy
+    import io
+
+    from gpa_adapt.backbone.rope import patch_positions
+
+    model = _model()
+    images = _images(2)
+    positions = patch_positions(2, 3, 5)[None]  # kept alive: its tables stay in the cache
+    with torch.no_grad():
+        expected = model(images)["depth"]
+        model.aggregator.rope(torch.randn(1, 3, positions.shape[1], 16), positions)
+        assert len(model.aggregator.rope._tables) == 1
+        buffer = io.BytesIO()
+        torch.save(model, buffer)
+        buffer.seek(0)
+        loaded = torch.load(buffer, weights_only=False)
+        clone = copy.deepcopy(model)
+        assert torch.equal(loaded(images)["depth"], expected)
+        assert torch.equal(clone(images)["depth"], expected)

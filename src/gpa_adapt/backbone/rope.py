@@ -47,6 +47,11 @@ class RotaryPositionEmbedding2D(nn.Module):
         self.base = float(base)
         self._tables: dict[tuple, tuple[weakref.ref, Tensor, Tensor]] = {}
 
+    def __getstate__(self) -> dict:
+        """Pickling (``torch.save(model)``, spawn) drops the cached tables (they hold weak references)."""
+        state = super().__getstate__() if hasattr(super(), "__getstate__") else self.__dict__
+        return {**state, "_tables": {}}
+
     def _half_angles(self, pos: Tensor, dim: int) -> Tensor:
         """``(batch | 1, tokens, dim)`` angles of one half (``dim`` = half the head size)."""
         inv_freq = 1.0 / (self.base ** (torch.arange(0, dim, 2, device=pos.device).float() / dim))

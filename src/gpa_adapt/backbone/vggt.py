@@ -31,8 +31,8 @@ class VGGT(nn.Module):
     ``world_points (B, S, H, W, 3)``, ``world_points_conf``, with query points ``track (B, S, N, 2)``,
     ``vis``, ``conf``, and in eval mode ``images``. Absent heads give no keys. An aggregator whose
     parameters are all frozen runs without autograd (same values, no graph kept for it). The
-    aggregator stores only the layers the heads read (:meth:`head_layers`): 5 of VGGT-1B's 24, which
-    at S = 100 frames of 154x518 is about 6.5 GB of fp32 tokens never kept.
+    aggregator stores only the layers the heads read (:meth:`head_layers`): 4 of VGGT-1B's 24, which
+    at S = 100 frames of 154x518 is about 6.7 GB of fp32 tokens never kept.
     """
 
     def __init__(self, config: VGGTConfig) -> None:
