@@ -234,3 +234,26 @@ def test_model_pickles_after_a_forward_with_cached_rope_tables():
         clone = copy.deepcopy(model)
         assert torch.equal(loaded(images)["depth"], expected)
         assert torch.equal(clone(images)["depth"], expected)
+
+
+def test_no_grad_autocast_keeps_no_weight_copies_and_gives_the_same_outputs():
+    from gpa_adapt.plan_inference import measured_peak_bytes
+
+    torch.set_num_threads(1)
+    model = _model(VGGTConfig.preset("tiny").with_heads(("camera", "depth")))
+    images = _images(2)
+
+    def run(cache: bool | None):
+        kwargs = {} if cache is None else {"cache_enabled": cache}
+        with torch.no_grad(), torch.autocast("cpu", dtype=torch.bfloat16, **kwargs):
+            return model(images)
+
+    run(None)
+    ours, peak = measured_peak_bytes(lambda: run(None))
+    _, peak_no_cache = measured_peak_bytes(lambda: run(False))
+    with torch.no_grad():
+        with torch.autocast("cpu", dtype=torch.bfloat16):
+            tokens, start = model.forward_features(images)  # the default cache
+        depth, _ = model.depth_head(tokens, images, start)  # heads run in fp32
+    assert torch.equal(ours["depth"], depth)
+    assert peak == peak_no_cache  # the default autocast context added ~2 bytes per aggregator weight

@@ -106,7 +106,7 @@ def test_plan_matches_measured_cpu_peak_within_15_percent(
     assert plan.peak == weights + images.numel() * 4 + plan.working_set
 
 
-def test_lean_plan_keeps_fewer_layers_and_bf16_caches_weights():
+def test_lean_plan_keeps_fewer_layers_and_bf16_shrinks_only_the_transients():
     config = VGGTConfig.preset("vggt-1b").with_heads(("camera", "depth"))
     lean = plan_inference_memory(config, 100, (154, 518), "bf16")
     full = plan_inference_memory(config, 100, (154, 518), "bf16-mixed", keep_all_layers=True)
@@ -114,7 +114,9 @@ def test_lean_plan_keeps_fewer_layers_and_bf16_caches_weights():
     assert lean.kept_layers == (4, 11, 17, 23) and len(full.kept_layers) == 24
     assert full.kept_outputs == 6 * lean.kept_outputs
     assert lean.peak < full.peak
-    assert lean.weights > fp32.weights  # bf16 copies of the aggregator weights
+    assert lean.weights == fp32.weights  # fp32 weights, no autocast cache without grad
+    assert lean.kept_outputs == fp32.kept_outputs  # the residual stream stays fp32 under autocast
+    assert lean.aggregator_stage < fp32.aggregator_stage  # bf16 linears and SDPA
     assert "peak (estimate)" in lean.format() and "4, 11, 17, 23" in lean.format()
     with pytest.raises(ConfigError, match="precision 'fp8' unknown"):
         plan_inference_memory(config, 10, (154, 518), "fp8")

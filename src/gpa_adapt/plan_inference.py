@@ -6,8 +6,8 @@ without allocating anything; :func:`max_inference_window` inverts it for a memor
 
 Model (checked against profiler-counted CPU peaks in ``tests/test_plan_inference.py``):
 
-* ``weights``: every parameter in fp32; under ``bf16-mixed`` autocast also caches one bf16 copy of
-  each aggregator weight for the whole forward (parameters that require grad, the default).
+* ``weights``: every parameter in fp32 (``VGGT.forward`` turns autocast's weight-cast cache off
+  without grad, so no bf16 copies are kept; each cast is freed after its one use).
 * ``inputs``: the fp32 images ``(B, S, 3, H, W)`` (the DPT heads read them at the end).
 * ``kept layers``: the aggregator outputs ``(B, S, P, 2*dim)`` (fp32 residual stream in both
   precisions) of the layers the heads read (:meth:`VGGT.head_layers`), or all ``depth`` with
@@ -200,19 +200,18 @@ def _head_output_bytes(cfg: DPTHeadConfig, frames: int, image_hw: tuple[int, int
     return _FP32 * frames * channels * full
 
 
-def _parameter_counts(config: VGGTConfig) -> tuple[int, int]:
-    """(all parameters, aggregator parameters) of a meta-device model (cached per config)."""
-    return _counts_of(json.dumps(config.to_dict(), sort_keys=True))
+def _parameter_count(config: VGGTConfig) -> int:
+    """Parameters of a meta-device model (cached per config)."""
+    return _count_of(json.dumps(config.to_dict(), sort_keys=True))
 
 
 @functools.lru_cache(maxsize=16)
-def _counts_of(config_json: str) -> tuple[int, int]:
+def _count_of(config_json: str) -> int:
     from gpa_adapt.backbone.vggt import build_vggt
 
     with torch.device("meta"):
         model = build_vggt(VGGTConfig.from_dict(json.loads(config_json)))
-    total = sum(p.numel() for p in model.parameters())
-    return total, sum(p.numel() for p in model.aggregator.parameters())
+    return sum(p.numel() for p in model.parameters())
 
 
 def measured_peak_bytes(fn: Callable[[], T]) -> tuple[T, int]:
@@ -274,8 +273,7 @@ def plan_inference_memory(
     tokens = frames * (1 + agg.num_register_tokens + grid[0] * grid[1])
     layer_bytes = _FP32 * tokens * 2 * agg.embed_dim
     kept = tuple(range(agg.depth)) if keep_all_layers else config.head_layers()
-    total_params, agg_params = _parameter_counts(config)
-    weights = _FP32 * total_params + (2 * agg_params if mixed else 0)
+    weights = _FP32 * _parameter_count(config)
     inputs = _FP32 * frames * 3 * height * width
 
     block = block_inference_bytes(tokens, agg.embed_dim, int(agg.embed_dim * agg.mlp_ratio), mixed=mixed)

@@ -23,6 +23,19 @@ def _autocast_off(device: torch.device):
     return torch.autocast(device_type=device.type, enabled=False)
 
 
+def _no_weight_cache(device: torch.device):
+    """Without grad, the same autocast but without its weight-cast cache (same values).
+
+    Autocast keeps a low-precision copy of every weight that requires grad until the outermost
+    autocast context exits; each aggregator weight is used once per forward, so without grad the
+    cache only costs memory (2 bytes per parameter: about 1.8 GB for VGGT-1B in bf16).
+    """
+    kind = device.type
+    if torch.is_grad_enabled() or not torch.is_autocast_enabled(kind):
+        return contextlib.nullcontext()
+    return torch.autocast(kind, dtype=torch.get_autocast_dtype(kind), cache_enabled=False)
+
+
 class VGGT(nn.Module):
     """Feed-forward multi-view geometry network with the reference's state-dict layout.
 
@@ -83,7 +96,8 @@ class VGGT(nn.Module):
         """Run the aggregator and every present head; ``query_points (B, N, 2)`` or ``(N, 2)`` pixels."""
         images = self._batched(images)
         frozen = not any(p.requires_grad for p in self.aggregator.parameters())
-        with torch.no_grad() if frozen else contextlib.nullcontext():  # a frozen backbone builds no graph
+        # a frozen backbone builds no graph; without grad, autocast caches no weight copies
+        with torch.no_grad() if frozen else contextlib.nullcontext(), _no_weight_cache(images.device):
             tokens_list, patch_start_idx = self.aggregator(images, self.head_layers())
         predictions: dict[str, Tensor | list[Tensor]] = {}
         with _autocast_off(images.device):
