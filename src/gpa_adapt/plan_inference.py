@@ -13,8 +13,9 @@ Model (checked against profiler-counted CPU peaks in ``tests/test_plan_inference
   precisions) of the layers the heads read (:meth:`VGGT.head_layers`), or all ``depth`` with
   ``keep_all_layers=True`` (the behaviour before the lean path).
 * the largest transient, whichever is larger: (a) the last global block's working set on all
-  ``S * P`` tokens while the earlier kept layers are stored (see :func:`block_inference_bytes`;
-  or a DINOv2 block plus the normalised images, if larger), or (b) a DPT head on one frame chunk
+  ``S * P`` tokens while the earlier kept layers and the RoPE cos/sin tables are stored (see
+  :func:`block_inference_bytes`; or a DINOv2 block plus the normalised images, if larger), or
+  (b) a DPT head on one frame chunk
   (``frames_chunk_size``, see :func:`dpt_inference_bytes`) while every kept layer and the outputs
   of the heads are stored.
 
@@ -283,10 +284,13 @@ def plan_inference_memory(
     embed_stage = inputs + block_inference_bytes(  # normalised images + a DINOv2 block
         dino_tokens, dino.embed_dim, int(dino.embed_dim * dino.mlp_ratio), mixed=mixed
     )
-    aggregator_stage = max(before_last * layer_bytes + block, embed_stage)
+    head_dim = agg.embed_dim // agg.num_heads
+    rope_tables = 2 * _FP32 * head_dim * (tokens + tokens // frames)  # cos, sin: global and frame grids
+    aggregator_stage = max(before_last * layer_bytes + block + rope_tables, embed_stage)
     breakdown = {
         "global block working set": block,
         "kept layers before the last": before_last * layer_bytes,
+        "RoPE tables": rope_tables,
         "embedder stage": embed_stage,
     }
 
