@@ -1,7 +1,9 @@
 """Analytic memory plan of one training step (parameters, gradients, optimizer state, activations).
 
 ``plan_memory(config, ["aggregator.global_blocks.*", "camera_head*"], window=10, image_hw=(154, 518),
-checkpointing=True)`` answers "will this recipe fit on my GPU?" without allocating anything.
+checkpointing=True)`` answers "will this recipe fit on my GPU?" without allocating anything. The
+inference counterpart (``plan_inference_memory``, ``max_inference_window``, ``parse_memory``) lives
+in :mod:`gpa_adapt.plan_inference` and is re-exported here.
 
 Model of a step (what autograd keeps; verified against measured peaks in ``tests/test_plan.py`` and
 ``benchmarks/gpu_check.py``):
@@ -14,10 +16,10 @@ Model of a step (what autograd keeps; verified against measured peaks in ``tests
   tensors of the input-gradient path (LN inputs, qkv, SDPA q/k/v/out, GELU input); a trainable one
   also keeps the inputs of its linears and LayerScales. With checkpointing a block keeps only its
   input, plus one block's full set while it is recomputed. The DPT heads keep full-resolution maps
-  (dominant at 518x518); the aggregator's per-layer outputs ``(B, S, P, 2*dim)`` are alive at the end
-  of the forward. In ``bf16-mixed`` the CUDA autocast dtypes are assumed (linears and SDPA in bf16,
-  LayerNorms and the residual stream in fp32, heads in fp32) plus bf16 copies of the weights that
-  take part in backward.
+  (dominant at 518x518); the aggregator's outputs ``(B, S, P, 2*dim)`` of the layers the heads read
+  (``VGGTConfig.head_layers``) are alive at the end of the forward. In ``bf16-mixed`` the CUDA
+  autocast dtypes are assumed (linears and SDPA in bf16, LayerNorms and the residual stream in
+  fp32, heads in fp32) plus bf16 copies of the weights that take part in backward.
 
 ``total`` is the sum of the four parts (an upper bound: in a real step the activations are freed
 while the gradients fill up); ``peak`` is ``parameters + optimizer_state + max(activations,
@@ -36,9 +38,25 @@ import torch
 from gpa_adapt.adapt.params import trainable_parameters
 from gpa_adapt.backbone.config import DPTHeadConfig, VGGTConfig
 from gpa_adapt.errors import ConfigError
+from gpa_adapt.plan_inference import (
+    InferencePlan,
+    max_inference_window,
+    parse_memory,
+    plan_inference_memory,
+)
 from gpa_adapt.recipe import Recipe
 
-__all__ = ["MemoryPlan", "block_activation_bytes", "dpt_activation_bytes", "plan_memory", "plan_recipe"]
+__all__ = [
+    "InferencePlan",
+    "MemoryPlan",
+    "block_activation_bytes",
+    "dpt_activation_bytes",
+    "max_inference_window",
+    "parse_memory",
+    "plan_inference_memory",
+    "plan_memory",
+    "plan_recipe",
+]
 
 PRECISIONS = ("bf16-mixed", "16-mixed", "32-true")
 OPTIMIZERS = {"adamw": 2, "adam": 2, "sgd": 0, "sgd-momentum": 1}
@@ -280,7 +298,8 @@ def plan_memory(
         grad_flow_params += sum(c for n, (c, _) in params.items() if _unit_of(n, config) == unit)
     if recompute:
         breakdown["checkpoint recompute"] = recompute
-    breakdown["aggregator outputs"] = _FP32 * agg.depth * frames * per_frame * 2 * agg.embed_dim
+    kept_layers = len(config.head_layers())  # only the layers the heads read are stored
+    breakdown["aggregator outputs"] = _FP32 * kept_layers * frames * per_frame * 2 * agg.embed_dim
     backbone_grad = first < len(units)
     if config.camera_head is not None and (backbone_grad or "camera_head" in trainable_units):
         cam = config.camera_head

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import contextlib
+from collections.abc import Collection
 
 import torch
 from torch import Tensor, nn
@@ -22,6 +23,19 @@ def _autocast_off(device: torch.device):
     return torch.autocast(device_type=device.type, enabled=False)
 
 
+def _no_weight_cache(device: torch.device):
+    """Without grad, the same autocast but without its weight-cast cache (same values).
+
+    Autocast keeps a low-precision copy of every weight that requires grad until the outermost
+    autocast context exits; each aggregator weight is used once per forward, so without grad the
+    cache only costs memory (2 bytes per parameter: about 1.8 GB for VGGT-1B in bf16).
+    """
+    kind = device.type
+    if torch.is_grad_enabled() or not torch.is_autocast_enabled(kind):
+        return contextlib.nullcontext()
+    return torch.autocast(kind, dtype=torch.get_autocast_dtype(kind), cache_enabled=False)
+
+
 class VGGT(nn.Module):
     """Feed-forward multi-view geometry network with the reference's state-dict layout.
 
@@ -29,7 +43,9 @@ class VGGT(nn.Module):
     ``pose_enc_list``, ``depth (B, S, H, W, 1)``, ``depth_conf (B, S, H, W)``,
     ``world_points (B, S, H, W, 3)``, ``world_points_conf``, with query points ``track (B, S, N, 2)``,
     ``vis``, ``conf``, and in eval mode ``images``. Absent heads give no keys. An aggregator whose
-    parameters are all frozen runs without autograd (same values, no graph kept for it).
+    parameters are all frozen runs without autograd (same values, no graph kept for it). The
+    aggregator stores only the layers the heads read (:meth:`head_layers`): 4 of VGGT-1B's 24, which
+    at S = 100 frames of 154x518 is about 6.7 GB of fp32 tokens never kept.
     """
 
     def __init__(self, config: VGGTConfig) -> None:
@@ -58,19 +74,34 @@ class VGGT(nn.Module):
             )
         return images
 
-    def forward_features(self, images: Tensor) -> tuple[list[Tensor], int]:
-        """Aggregator tokens: list of ``(B, S, P, 2*dim)`` per layer and ``patch_start_idx``."""
-        return self.aggregator(self._batched(images))
+    def head_layers(self) -> tuple[int, ...]:
+        """Sorted aggregator layer numbers the attached heads read (:meth:`VGGTConfig.head_layers`).
+
+        The camera head reads the last layer; each DPT head (depth, point, the track head's feature
+        extractor) its ``intermediate_layer_idx``. No heads: ``()``.
+        """
+        return self.config.head_layers()
+
+    def forward_features(
+        self, images: Tensor, keep_layers: Collection[int] | None = None
+    ) -> tuple[list[Tensor | None], int]:
+        """Aggregator tokens: one ``(B, S, P, 2*dim)`` entry per layer and ``patch_start_idx``.
+
+        Every layer by default; with ``keep_layers`` (e.g. :meth:`head_layers`) only those are stored
+        and the others are ``None`` (same list length, same values for the kept layers).
+        """
+        return self.aggregator(self._batched(images), keep_layers)
 
     def forward(self, images: Tensor, query_points: Tensor | None = None) -> dict[str, Tensor | list[Tensor]]:
         """Run the aggregator and every present head; ``query_points (B, N, 2)`` or ``(N, 2)`` pixels."""
         images = self._batched(images)
         frozen = not any(p.requires_grad for p in self.aggregator.parameters())
-        with torch.no_grad() if frozen else contextlib.nullcontext():  # a frozen backbone builds no graph
-            tokens_list, patch_start_idx = self.aggregator(images)
+        # a frozen backbone builds no graph; without grad, autocast caches no weight copies
+        with torch.no_grad() if frozen else contextlib.nullcontext(), _no_weight_cache(images.device):
+            tokens_list, patch_start_idx = self.aggregator(images, self.head_layers())
         predictions: dict[str, Tensor | list[Tensor]] = {}
         with _autocast_off(images.device):
-            heads_input = [t.float() for t in tokens_list]
+            heads_input = [None if t is None else t.float() for t in tokens_list]
             if self.camera_head is not None:
                 pose_enc_list = self.camera_head(heads_input)
                 predictions["pose_enc"] = pose_enc_list[-1]
