@@ -18,9 +18,15 @@ mean distance of the points to the first camera).
 At the end the script scores the network (VGGT reading) and the constant-velocity baseline on
 held-out ``clear`` sequences of turning routes (seeds never used for training) and prints both.
 
+The packaged file came from ``--minutes 70 --threads 1`` on the shared 2-core sandbox (10,931 steps
+of 4 windows; 83 s of rendering first): held-out ATE 2.189 m against 1.917 m for constant velocity,
+so the target of half the constant-velocity error is *not* met (the previous file: 2.034 m). A
+wall-clock budget depends on the machine; ``--steps N`` fixes the schedule instead (the same seed
+and steps give the same weights on the same torch build and thread count).
+
 Usage::
 
-    python scripts/make_demo_checkpoint.py [--minutes 75] [--threads 2] [--out PATH]
+    python scripts/make_demo_checkpoint.py [--minutes 70 | --steps 11000] [--threads 2] [--out PATH]
 """
 
 from __future__ import annotations
@@ -123,7 +129,7 @@ def supervised_loss(
 
 
 def train(
-    minutes: float,
+    minutes: float | None,
     seed: int,
     sequences: int,
     frames: int,
@@ -131,8 +137,10 @@ def train(
     lr: float = 5e-4,
     rotation_weight: float = 10.0,
     log_every: int = 100,
+    steps: int | None = None,
 ) -> torch.nn.Module:
-    """Pre-train the demo network for a wall-clock budget (cosine LR over it); returns it in eval mode."""
+    """Pre-train the demo network for ``steps`` steps or else a wall-clock budget of ``minutes``
+    (cosine LR over either); returns it in eval mode."""
     torch.manual_seed(seed)
     generator = torch.Generator().manual_seed(seed)
     t0 = time.time()
@@ -141,11 +149,11 @@ def train(
     model = build_vggt(demo_config())
     model.train()
     optimizer = torch.optim.AdamW(model.parameters(), lr=lr, weight_decay=0.01)
-    budget = minutes * 60.0
+    budget = (minutes or 0.0) * 60.0
     start = time.time()
     step = 0
-    while time.time() - start < budget:
-        progress = (time.time() - start) / budget
+    while (step < steps) if steps else (time.time() - start < budget):
+        progress = step / steps if steps else (time.time() - start) / budget
         factor = min(1.0, (step + 1) / 200) * (0.02 + 0.98 * 0.5 * (1 + math.cos(math.pi * progress)))
         for group in optimizer.param_groups:
             group["lr"] = lr * factor
@@ -187,7 +195,8 @@ def score_held_out(model: torch.nn.Module) -> dict[str, float]:
 def main(argv: list[str] | None = None) -> Path:
     """Command-line entry point; returns the written path."""
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--minutes", type=float, default=75.0, help="training wall-clock budget (default 75)")
+    parser.add_argument("--minutes", type=float, default=70.0, help="training wall-clock budget (default 70)")
+    parser.add_argument("--steps", type=int, help="train exactly this many steps instead of --minutes")
     parser.add_argument("--sequences", type=int, default=24, help="clear sequences to render (default 24)")
     parser.add_argument("--frames", type=int, default=60, help="frames per sequence (default 60)")
     parser.add_argument("--batch", type=int, default=4, help="windows per step (default 4)")
@@ -201,7 +210,14 @@ def main(argv: list[str] | None = None) -> Path:
     args = parser.parse_args(argv)
     torch.set_num_threads(args.threads)
     model = train(
-        args.minutes, args.seed, args.sequences, args.frames, args.batch, args.lr, args.rotation_weight
+        args.minutes,
+        args.seed,
+        args.sequences,
+        args.frames,
+        args.batch,
+        args.lr,
+        args.rotation_weight,
+        steps=args.steps,
     )
     scores = score_held_out(model)
     print(

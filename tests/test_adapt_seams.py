@@ -108,3 +108,19 @@ def test_deprecated_data_size_key_and_keyword():
     with warnings.catch_warnings():
         warnings.simplefilter("error")
         assert next(iter(windows(open_sequence(SPEC), window=3)))["images"].shape[0] == 3
+
+
+def test_adapted_weights_do_not_depend_on_what_was_evaluated_before_training(tmp_path):
+    """Baselines and the "before" scores run before training; they must not shift its random state."""
+    runs = {}
+    for name, extra in (
+        ("plain", ["eval.before=false", "eval.baselines=[]"]),
+        ("scored", ["eval.before=true", "eval.baselines=[constant_velocity,opencv_vo]"]),
+    ):
+        out = tmp_path / name
+        data = [f"data.train=[{SPEC}]", "data.window=4", "data.resize=[28,56]", "data.windows_per_epoch=3"]
+        args = ["fit", "--recipe", "bench", "--out", str(out), "trainer.max_steps=3", *data, *EVAL, *extra]
+        assert main(args) == 0
+        runs[name] = load_module(out / "adapted.safetensors", EVAL).model.state_dict()
+    assert runs["plain"].keys() == runs["scored"].keys()
+    assert all(torch.equal(runs["plain"][k], runs["scored"][k]) for k in runs["plain"])

@@ -208,6 +208,8 @@ def fit(
                 say(_metrics_line(tag, summary[tag]))
             del network, baseline
 
+    # the same random state whether or not baselines and "before" ran (they may draw random numbers)
+    L.seed_everything(recipe.seed, workers=True, verbose=False)
     module = GPAModule.from_backbone(recipe.backbone.source, recipe)
     trainer = build_trainer(recipe, run_dir, tensorboard=tensorboard)
     trainable = sum(p.numel() for p in module.parameters() if p.requires_grad)
