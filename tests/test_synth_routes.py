@@ -118,7 +118,7 @@ def digest(seq) -> str:
 
 
 def fingerprint(seq) -> tuple:
-    """(sha256 of poses, K, timestamps to 1e-9; image mean, image std, valid-depth mean, depth std, mask count)."""
+    """Poses, K, timestamps sha256 (to 1e-9); image mean and std; valid-depth mean and std; mask count."""
     h = hashlib.sha256()
     for name in ("poses", "K", "timestamps"):  # rounded: libm's last bit may differ between CPUs
         h.update(np.round(getattr(seq, name).double().numpy(), 9).tobytes())
