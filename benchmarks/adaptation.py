@@ -106,7 +106,7 @@ def run_one(job: dict[str, Any]) -> dict[str, Any]:
         f"seed={job['seed']}",
         f"threads={job['threads']}",
         "trainer.enable_progress_bar=false",
-        f"eval.before={'true' if job['before'] else 'false'}",
+        f"eval.before={'true' if job['score_before'] else 'false'}",
         f"eval.baselines={json.dumps(job['baselines'])}",
         "eval.plot=false",
         *job["overrides"],
@@ -148,7 +148,15 @@ def main(argv: list[str] | None = None) -> int:
     )
     parser.add_argument("overrides", nargs="*", help="recipe overrides applied to every run (key=value)")
     parser.add_argument("--json", type=Path, default=ROOT / "benchmarks" / "results" / "adaptation.json")
+    parser.add_argument("--report", type=Path, metavar="JSON", help="print the tables of a saved run")
     args = parser.parse_args(argv)
+    if args.report:
+        saved = json.loads(args.report.read_text())["runs"]
+        for run in saved:  # runs saved before the job flag was renamed carried it as "before"
+            if isinstance(run.get("before"), bool):
+                run["score_before"] = run.pop("before")
+        report(saved, {r["target"]: r["spec"] for r in saved})
+        return 0
     suite = targets(args.frames, args.size, args.quick)
     if args.targets:
         suite = {k: v for k, v in suite.items() if any(fnmatch.fnmatch(k, g) for g in args.targets)}
@@ -166,7 +174,7 @@ def main(argv: list[str] | None = None) -> int:
                         "target": label,
                         "spec": spec,
                         "seed": seed,
-                        "before": first,
+                        "score_before": first,
                         "baselines": ["constant_velocity", "opencv_vo"] if first else [],
                     }
                 )
@@ -181,7 +189,7 @@ def main(argv: list[str] | None = None) -> int:
                         "target": label,
                         "spec": spec,
                         "seed": 0,
-                        "before": False,
+                        "score_before": False,
                         "baselines": [],
                         "overrides": [*args.overrides, f"backbone.init={init}"],
                     }
@@ -197,7 +205,7 @@ def main(argv: list[str] | None = None) -> int:
                         "target": label,
                         "spec": spec,
                         "seed": 0,
-                        "before": False,
+                        "score_before": False,
                         "baselines": [],
                         "overrides": [*args.overrides, *extra],
                     }
