@@ -8,8 +8,9 @@ loop, but folding a wrong odometry shut does not make it right: the ATE rises (5
 the previous packaged model it fell, 6.05 -> 5.59 m). The KITTI 09 oracle in
 test_inference_pose_graph.py is where closing loops is shown to restore the shape. What this proves
 on a real network: descriptors from its own tokens find the revisits, verification on loop windows
-keeps only true ones, the graph closes them, and the outputs are written. On a long straight drive whose buildings all share their textures (no revisit, much alike),
-no loop is accepted, with the default or the relaxed prior.
+keeps only true ones, the graph closes them, and the outputs are written. On a long straight drive
+whose buildings all share their textures (no revisit, much alike), no loop is accepted, with the
+default or the relaxed prior.
 """
 
 from __future__ import annotations
