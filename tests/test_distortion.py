@@ -166,7 +166,7 @@ def test_windows_resize_and_crop_undistorted_frames_with_exact_intrinsics(street
     seq = open_sequence(tmp_path)
     assert seq.distortion.coeffs == tuple(D)
     for resize, mode in (((98, 322), "resize"), ((112, 308), "crop")):
-        window = next(iter(windows(seq, size=2, resize=resize, mode=mode)))
+        window = next(iter(windows(seq, window=2, resize=resize, mode=mode)))
         K_window = window["intrinsics"].double().numpy()
         reference, _ = pinhole_view(street, K_window, resize)
         frames = window["images"].permute(0, 2, 3, 1).numpy()
@@ -206,7 +206,7 @@ def test_zero_distortion_is_bit_identical_to_the_pinhole_path(tmp_path):
         handle.write("dist: [0.0, 0.0, 0.0, 0.0, 0.0]\n")
     plain, zero = open_sequence(tmp_path / "plain"), open_sequence(tmp_path / "zero")
     assert type(zero) is ImageFileSequence and torch.equal(zero.K, plain.K)
-    for a, b in zip(windows(plain, size=3, resize=(20, 28)), windows(zero, size=3, resize=(20, 28))):
+    for a, b in zip(windows(plain, window=3, resize=(20, 28)), windows(zero, window=3, resize=(20, 28))):
         assert torch.equal(a["images"], b["images"]) and torch.equal(a["intrinsics"], b["intrinsics"])
     assert open_sequence(tmp_path / "plain", dist=[0, 0, 0, 0], dist_model="fisheye") is not None
     assert type(open_sequence(tmp_path / "plain", dist="0,0,0,0")) is ImageFileSequence

@@ -97,7 +97,7 @@ def test_brno_reads_the_published_calibration_exactly_and_undistorts(tmp_path):
     assert K_new[0, 0] > 0.9 * K[0, 0] and abs(K_new[0, 2] - 959.5) < 10 and abs(K_new[1, 2] - 599.5) < 30
     check_undistortion_by_forward_model(seq, K, dist)
     torch.testing.assert_close(seq.timestamps, torch.from_numpy(stamps / 1e9), rtol=0, atol=1e-6)
-    window = next(iter(windows(seq, size=2, resize="keep_aspect")))
+    window = next(iter(windows(seq, window=2, resize="keep_aspect")))
     assert window["images"].shape == (2, 3, 322, 518) and "poses" not in window
     sx, sy = 518 / 1920, 322 / 1200
     expected_K = torch.tensor(
@@ -249,6 +249,6 @@ def test_boreas_poses_and_times_on_real_devkit_rows(tmp_path):
         seq.K.double(),
         torch.tensor([[1460.98, 0, 1230.0], [0, 1460.93, 1035.08], [0, 0, 1]], dtype=torch.float64),
     )
-    window = next(iter(windows(seq, size=5, step=10)))
+    window = next(iter(windows(seq, window=5, step=10)))
     relative = np.linalg.inv(expected[0]) @ expected[0:41:10]
     torch.testing.assert_close(window["poses"], torch.from_numpy(relative).float(), rtol=0, atol=1e-4)
