@@ -141,7 +141,9 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--size", default="56x168", help="HxW of the synthetic targets (default 56x168)")
     parser.add_argument("--workers", type=int, default=2, help="parallel runs (default 2)")
     parser.add_argument("--threads", type=int, default=1, help="torch threads per run (default 1)")
-    parser.add_argument("--only", choices=("suite", "tables"), help="only the suite or only Table II / IV")
+    parser.add_argument(
+        "--only", choices=("suite", "tables", "table2"), help="only the suite, Table II / IV, or Table II"
+    )
     parser.add_argument("--quick", action="store_true", help="2 targets, 1 seed, no tables")
     parser.add_argument(
         "--targets", nargs="+", metavar="GLOB", help="only the targets matching these globs (e.g. 'snow/*')"
@@ -163,7 +165,7 @@ def main(argv: list[str] | None = None) -> int:
     seeds = 1 if args.quick else args.seeds
     base = {"recipe": args.recipe, "threads": args.threads, "overrides": list(args.overrides)}
     jobs: list[dict[str, Any]] = []
-    if args.only != "tables":
+    if args.only in (None, "suite"):
         for label, spec in suite.items():
             for seed in range(seeds):
                 first = seed == 0
@@ -194,7 +196,7 @@ def main(argv: list[str] | None = None) -> int:
                         "overrides": [*args.overrides, f"backbone.init={init}"],
                     }
                 )
-        for name in PAPER_TABLE_IV:
+        for name in PAPER_TABLE_IV if args.only != "table2" else ():
             extra = ablation_overrides(name)
             for label, spec in suite.items():
                 jobs.append(
