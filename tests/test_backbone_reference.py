@@ -27,15 +27,6 @@ TRACK_KEYS = ("output.track", "output.vis", "output.conf", "intermediate.track_l
 ATOL, RTOL = 1e-5, 1e-4
 
 
-@pytest.fixture
-def single_thread():
-    """The reference vectors were produced with one CPU thread."""
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(threads)
-
-
 @pytest.fixture(scope="module")
 def reference() -> dict[str, torch.Tensor]:
     return load_file(str(DATA / "tiny-reference.safetensors"))

@@ -42,14 +42,6 @@ def medium_model():
     return build_vggt(medium_config()).eval()
 
 
-@pytest.fixture
-def one_thread():
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(threads)
-
-
 def test_measured_peak_counts_tensors_alive():
     def work():
         a = torch.empty(1000, 1000)  # 4 MB
@@ -63,7 +55,7 @@ def test_measured_peak_counts_tensors_alive():
     assert b.shape == (2000, 1000) and c.numel() == 500_000
 
 
-def test_block_working_set_is_exact_on_cpu(one_thread):
+def test_block_working_set_is_exact_on_cpu(single_thread):
     block = Block(384, 6, init_values=0.01, qk_norm=True, rope=RotaryPositionEmbedding2D(100.0))
     x = torch.randn(1, 2000, 384)
     positions = torch.randint(0, 10, (1, 2000, 2))
@@ -82,7 +74,7 @@ def test_block_working_set_is_exact_on_cpu(one_thread):
     ],
 )
 def test_plan_matches_measured_cpu_peak_within_15_percent(
-    medium_model, one_thread, frames, hw, keep_all, chunk, stage
+    medium_model, single_thread, frames, hw, keep_all, chunk, stage
 ):
     model = medium_model
     images = torch.rand(1, frames, 3, *hw)
