@@ -78,7 +78,7 @@ def ablation_overrides(name: str) -> list[str]:
     from gpa_adapt.recipe import load_recipe, recipe_path, recipe_to_dict
 
     path = recipe_path(f"ablations/{name}")
-    parent = OmegaConf.load(path).get("defaults", ["base"])
+    parent = OmegaConf.to_container(OmegaConf.load(path)).get("defaults", ["base"])
     base = recipe_to_dict(
         load_recipe(parent[0] if isinstance(parent, list) else parent, check_components=False)
     )
@@ -142,7 +142,9 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--workers", type=int, default=2, help="parallel runs (default 2)")
     parser.add_argument("--threads", type=int, default=1, help="torch threads per run (default 1)")
     parser.add_argument(
-        "--only", choices=("suite", "tables", "table2"), help="only the suite, Table II / IV, or Table II"
+        "--only",
+        choices=("suite", "tables", "table2", "table4"),
+        help="only the suite, Table II and IV, Table II or Table IV",
     )
     parser.add_argument("--quick", action="store_true", help="2 targets, 1 seed, no tables")
     parser.add_argument(
@@ -181,7 +183,7 @@ def main(argv: list[str] | None = None) -> int:
                     }
                 )
     if args.only != "suite" and not args.quick:
-        for init in TABLE_II:
+        for init in TABLE_II if args.only != "table4" else ():
             for label, spec in suite.items():
                 jobs.append(
                     {

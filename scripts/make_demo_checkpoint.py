@@ -18,6 +18,13 @@ mean distance of the points to the first camera).
 At the end the script scores the network (VGGT reading) and the constant-velocity baseline on
 held-out ``clear`` sequences of turning routes (seeds never used for training) and prints both.
 
+``--rotation-jitter P`` (default 0, off) renders the training streets with a margin and shows a
+fraction ``P`` of the windows through cameras turned by up to ±6 deg of yaw and ±1.5 deg of pitch and
+roll per frame (:func:`gpa_adapt.synth.rotated_views.rotated_views`: exact images, depth and poses),
+so that rotation cannot be guessed from the road's appearance; ``--translation-weight`` scales the
+translation slots of the camera loss. In a 12-minute probe (2,000 steps) they improved held-out
+rotation a little and translation not at all (``benchmarks/RESULTS.md``).
+
 The packaged file came from ``--minutes 70 --threads 1`` on the shared 2-core sandbox (10,931 steps
 of 4 windows; 83 s of rendering first): held-out ATE 2.189 m against 1.917 m for constant velocity,
 so the target of half the constant-velocity error is *not* met (the previous file: 2.034 m). A
@@ -40,8 +47,8 @@ import torch
 
 from gpa_adapt.backbone import VGGTConfig, build_vggt, extri_intri_to_pose_encoding
 from gpa_adapt.backbone.loading import save_backbone
-from gpa_adapt.geometry import se3_inverse
-from gpa_adapt.synth import render_sequence
+from gpa_adapt.geometry import se3_inverse, so3_exp
+from gpa_adapt.synth import render_sequence, rotated_views
 
 DEFAULT_OUT = Path(__file__).resolve().parents[1] / "src" / "gpa_adapt" / "assets" / "demo-clear.safetensors"
 SIZE = (56, 168)
@@ -51,6 +58,11 @@ HELD_OUT = (
     "synth:clear?route=curves&frames=60&seed={seed}&size=56x168&stops=0",
 )
 HELD_OUT_SEEDS = (9001, 9002)  # training renders use seeds 100 + i, far from these
+MARGIN = (
+    8,
+    24,
+)  # rows, columns rendered around SIZE for rotation jitter (same 1:3 aspect, so one focal scale)
+JITTER_DEG = (1.5, 6.0, 1.5)  # largest pitch (x), yaw (y), roll (z) turn of a jittered frame
 
 
 def demo_config() -> VGGTConfig:
@@ -58,9 +70,11 @@ def demo_config() -> VGGTConfig:
     return VGGTConfig.preset("tiny").with_heads(["camera", "depth"])
 
 
-def render_training_set(count: int, frames: int, seed: int) -> list:
-    """``count`` clear sequences of ``frames`` frames at :data:`SIZE`, cycling through the routes
+def render_training_set(count: int, frames: int, seed: int, margin: bool = False) -> list:
+    """``count`` clear sequences of ``frames`` frames at :data:`SIZE` (plus :data:`MARGIN` on each
+    side when ``margin``, with the focal length of the unmargined frame), cycling through the routes
     with random focal scale, principal point, stops and speed changes."""
+    size = (SIZE[0] + 2 * MARGIN[0], SIZE[1] + 2 * MARGIN[1]) if margin else SIZE
     sequences = []
     for i in range(count):
         g = torch.Generator().manual_seed(seed + i)
@@ -69,11 +83,11 @@ def render_training_set(count: int, frames: int, seed: int) -> list:
             render_sequence(
                 "clear",
                 frames,
-                size=SIZE,
+                size=size,
                 seed=seed + i,
                 route=ROUTES[i % len(ROUTES)],
                 stops=int(i % 3 == 0),
-                focal_scale=0.8 + 0.5 * u[0],
+                focal_scale=(0.8 + 0.5 * u[0]) * (SIZE[1] / size[1] if margin else 1.0),
                 principal_dx=0.06 * (u[1] - 0.5),
                 principal_dy=0.06 * (u[2] - 0.5),
                 speed_change=0.5 * u[3],
@@ -82,10 +96,24 @@ def render_training_set(count: int, frames: int, seed: int) -> list:
     return sequences
 
 
+def _jitter_rotations(frames: int, generator: torch.Generator) -> torch.Tensor:
+    """``(frames, 3, 3)`` independent turns, uniform within :data:`JITTER_DEG` per axis."""
+    limit = torch.deg2rad(torch.tensor(JITTER_DEG, dtype=torch.float64))
+    return so3_exp((2 * torch.rand(frames, 3, generator=generator, dtype=torch.float64) - 1) * limit)
+
+
 def sample_batch(
-    sequences: list, batch: int, window: int, generator: torch.Generator, max_step: int = 3
+    sequences: list,
+    batch: int,
+    window: int,
+    generator: torch.Generator,
+    max_step: int = 3,
+    rotation_jitter: float = 0.0,
 ) -> dict[str, torch.Tensor]:
     """Random windows (frame step 1 to ``max_step``) with VGGT-normalised ground truth.
+
+    With ``rotation_jitter > 0`` the sequences must carry :data:`MARGIN`; that fraction of the
+    windows is seen through turned cameras, the rest through the plain centre crop.
 
     Returns ``images (B, S, 3, H, W)``, ``pose_enc (B, S, 9)``, ``depth (B, S, H, W)`` (0 = invalid).
     """
@@ -95,27 +123,35 @@ def sample_batch(
         step = int(torch.randint(1, max_step + 1, (1,), generator=generator))
         start = int(torch.randint(len(seq.images) - (window - 1) * step, (1,), generator=generator))
         idx = torch.arange(start, start + window * step, step)
-        poses = seq.gt_poses[idx].double()
-        poses = se3_inverse(poses[:1]) @ poses
-        depth = seq.depth[idx].double()
+        frames, depth, poses, K = seq.images[idx].float(), seq.depth[idx].double(), seq.gt_poses[idx], seq.K
+        if rotation_jitter > 0:
+            turned = float(torch.rand(1, generator=generator)) < rotation_jitter
+            turns = _jitter_rotations(window, generator) if turned else torch.eye(3).expand(window, 3, 3)
+            frames, depth, poses, K = rotated_views(frames, depth.float(), poses, K, turns, SIZE)
+            depth = depth.double()
+        poses = se3_inverse(poses[:1].double()) @ poses.double()
         valid = depth > 0
         scale = depth[valid].mean()
         poses[:, :3, 3] /= scale
         w2c = se3_inverse(poses)
-        K = seq.K.double().expand(window, 3, 3)
-        encodings.append(extri_intri_to_pose_encoding(w2c, K, SIZE).float())
+        encodings.append(extri_intri_to_pose_encoding(w2c, K.double().expand(window, 3, 3), SIZE).float())
         depths.append((depth / scale).float())
-        images.append(seq.images[idx].float())
+        images.append(frames)
     return {"images": torch.stack(images), "pose_enc": torch.stack(encodings), "depth": torch.stack(depths)}
 
 
 def supervised_loss(
-    model: torch.nn.Module, batch: dict[str, torch.Tensor], rotation_weight: float = 10.0, alpha: float = 0.2
+    model: torch.nn.Module,
+    batch: dict[str, torch.Tensor],
+    rotation_weight: float = 10.0,
+    alpha: float = 0.2,
+    translation_weight: float = 1.0,
 ) -> tuple:
     """VGGT-style camera + confidence-weighted depth loss; returns ``(total, camera, depth)``."""
     out = model(batch["images"])
     target = batch["pose_enc"]
     slot_weight = torch.ones(target.shape[-1])
+    slot_weight[0:3] = translation_weight
     slot_weight[3:7] = rotation_weight
     iterations = out["pose_enc_list"]
     weights = [0.6 ** (len(iterations) - 1 - i) for i in range(len(iterations))]
@@ -138,13 +174,15 @@ def train(
     rotation_weight: float = 10.0,
     log_every: int = 100,
     steps: int | None = None,
+    rotation_jitter: float = 0.0,
+    translation_weight: float = 1.0,
 ) -> torch.nn.Module:
     """Pre-train the demo network for ``steps`` steps or else a wall-clock budget of ``minutes``
     (cosine LR over either); returns it in eval mode."""
     torch.manual_seed(seed)
     generator = torch.Generator().manual_seed(seed)
     t0 = time.time()
-    data = render_training_set(sequences, frames, seed=100 + seed)
+    data = render_training_set(sequences, frames, seed=100 + seed, margin=rotation_jitter > 0)
     print(f"rendered {sequences} x {frames} frames in {time.time() - t0:.0f} s", flush=True)
     model = build_vggt(demo_config())
     model.train()
@@ -158,8 +196,9 @@ def train(
         for group in optimizer.param_groups:
             group["lr"] = lr * factor
         window = int(torch.randint(3, 7, (1,), generator=generator))
+        windows = sample_batch(data, batch, window, generator, rotation_jitter=rotation_jitter)
         total, camera, depth = supervised_loss(
-            model, sample_batch(data, batch, window, generator), rotation_weight
+            model, windows, rotation_weight, translation_weight=translation_weight
         )
         optimizer.zero_grad(set_to_none=True)
         total.backward()
@@ -204,6 +243,15 @@ def main(argv: list[str] | None = None) -> Path:
     parser.add_argument(
         "--rotation-weight", type=float, default=10.0, help="quaternion slot weight (default 10)"
     )
+    parser.add_argument(
+        "--translation-weight", type=float, default=1.0, help="translation slot weight (default 1)"
+    )
+    parser.add_argument(
+        "--rotation-jitter",
+        type=float,
+        default=0.0,
+        help="fraction of windows seen through turned cameras (default 0: off)",
+    )
     parser.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
     parser.add_argument("--threads", type=int, default=2, help="torch CPU threads (default 2)")
     parser.add_argument("--out", type=Path, default=DEFAULT_OUT, help=f"output file (default {DEFAULT_OUT})")
@@ -218,6 +266,8 @@ def main(argv: list[str] | None = None) -> Path:
         args.lr,
         args.rotation_weight,
         steps=args.steps,
+        rotation_jitter=args.rotation_jitter,
+        translation_weight=args.translation_weight,
     )
     scores = score_held_out(model)
     print(

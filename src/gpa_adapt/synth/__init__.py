@@ -7,7 +7,8 @@ drives, turns and stops. ``route`` picks the road's shape (:data:`ROUTES`: ``mix
 ``curves``, ``junctions``, ``hills``, ``loop``; see :mod:`gpa_adapt.synth.routes`), the knobs
 (:class:`SynthKnobs`) everything else, including the intrinsics (``focal_scale``, ``principal_dx``,
 ``principal_dy``) and look-alike textures (``repeat_textures``). ``write_kitti`` / ``read_kitti``
-store and load a sequence in the KITTI-odometry layout.
+store and load a sequence in the KITTI-odometry layout; ``rotated_views`` shows rendered frames through
+cameras turned about their centres (exact images, depth and poses), for rotation-jitter pre-training.
 """
 
 from __future__ import annotations
@@ -15,6 +16,7 @@ from __future__ import annotations
 from gpa_adapt.synth.kitti_io import read_kitti, write_kitti
 from gpa_adapt.synth.presets import PRESETS, SynthKnobs, list_presets
 from gpa_adapt.synth.render import KITTI_K, KITTI_SIZE, intrinsics_for, render_sequence
+from gpa_adapt.synth.rotated_views import rotated_views
 from gpa_adapt.synth.routes import ROUTES
 from gpa_adapt.synth.sequence import SynthSequence
 
@@ -29,5 +31,6 @@ __all__ = [
     "list_presets",
     "read_kitti",
     "render_sequence",
+    "rotated_views",
     "write_kitti",
 ]
