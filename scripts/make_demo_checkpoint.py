@@ -22,8 +22,9 @@ held-out ``clear`` sequences of turning routes (seeds never used for training) a
 fraction ``P`` of the windows through cameras turned by up to ±6 deg of yaw and ±1.5 deg of pitch and
 roll per frame (:func:`gpa_adapt.synth.rotated_views.rotated_views`: exact images, depth and poses),
 so that rotation cannot be guessed from the road's appearance; ``--translation-weight`` scales the
-translation slots of the camera loss. In a 12-minute probe (2,000 steps) they improved held-out
-rotation a little and translation not at all (``benchmarks/RESULTS.md``).
+translation slots of the camera loss. In 12-minute probes (about 1,500 steps, 1 thread) they did
+not help: ``--rotation-jitter 0.5 --translation-weight 10`` left in-window translation at ~30x the
+constant-velocity error, as without, and rotation was worse (``benchmarks/RESULTS.md``).
 
 The packaged file came from ``--minutes 70 --threads 1`` on the shared 2-core sandbox (10,931 steps
 of 4 windows; 83 s of rendering first): held-out ATE 2.189 m against 1.917 m for constant velocity,
