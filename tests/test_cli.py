@@ -130,6 +130,51 @@ def test_eval_command_prints_metrics(tmp_path, capsys):
     assert results["ate.scale"] == pytest.approx(0.5, rel=1e-6)
 
 
+def test_eval_scores_a_baseline_on_a_sequence(tmp_path, capsys):
+    from gpa_adapt.geometry import so3_exp
+    from gpa_adapt.synth import render_sequence, write_kitti
+    from gpa_adapt.trajectory_io import write_kitti as write_poses
+
+    folder = write_kitti(render_sequence("clear", 10, size=(24, 72), seed=1), tmp_path / "data")
+    # ground truth a constant-velocity camera drives exactly: tilted, along its own optical axis
+    R = so3_exp(torch.tensor([0.1, -0.7, 0.2], dtype=torch.float64))
+    gt = torch.eye(4, dtype=torch.float64).repeat(10, 1, 1)
+    gt[:, :3, :3] = R
+    gt[:, :3, 3] = torch.tensor([4.0, -1.0, 9.0]) + 1.3 * torch.arange(10.0)[:, None] * R[:, 2]
+    straight, curved = tmp_path / "straight.txt", tmp_path / "curved.txt"
+    write_poses(straight, gt)
+    gt[:, 0, 3] += 0.1 * torch.arange(10.0) ** 2
+    write_poses(curved, gt)
+    sequence = f"kitti:{folder}"
+    scores = []
+    for path in (straight, curved):
+        args = [
+            "eval",
+            "--gt",
+            str(path),
+            "--baseline",
+            "constant_velocity",
+            "--sequence",
+            sequence,
+            "--json",
+        ]
+        assert main(args) == 0
+        scores.append(json.loads(capsys.readouterr().out)["ate.rmse"])
+    assert scores[0] < 1e-6 and scores[1] > 0.3
+    write_poses(tmp_path / "short.txt", gt[:7])
+    bad = [
+        "eval",
+        "--gt",
+        str(tmp_path / "short.txt"),
+        "--baseline",
+        "constant_velocity",
+        "--sequence",
+        sequence,
+    ]
+    assert main(bad) == 2
+    assert "has 7 poses but sequence" in capsys.readouterr().err
+
+
 def test_usage_and_input_errors_exit_2_without_traceback(capsys):
     with pytest.raises(SystemExit) as usage:
         main(["fit"])

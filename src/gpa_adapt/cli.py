@@ -3,7 +3,8 @@
 ``fit`` -> :func:`gpa_adapt.adapt.fit` (writes ``RUN/config.yaml``, ``logs/metrics.csv``,
 ``checkpoints/last.ckpt``, ``adapted.safetensors``, ``summary.json``, trajectory plots);
 ``validate`` -> :func:`gpa_adapt.adapt.validate`; ``predict`` -> :func:`gpa_adapt.inference.run_prediction`;
-``eval`` -> :func:`gpa_adapt.metrics.evaluate_files`; ``export`` -> :func:`gpa_adapt.adapt.load_module`
+``eval`` -> :func:`gpa_adapt.metrics.evaluate_files` (``--baseline``:
+:func:`gpa_adapt.baselines.evaluate_baseline`); ``export`` -> :func:`gpa_adapt.adapt.load_module`
 + ``export``; ``plan`` -> :mod:`gpa_adapt.plan`; ``synth`` -> :func:`gpa_adapt.synth.render_sequence`.
 Usage errors exit with status 2 (argparse); bad input (:class:`~gpa_adapt.errors.GPAError`) also exits
 with 2 after a one-line message, without a traceback.
@@ -108,22 +109,14 @@ def _cmd_predict(args: argparse.Namespace) -> int:
 
 
 def _cmd_eval(args: argparse.Namespace) -> int:
-    from gpa_adapt.metrics import evaluate_files, evaluate_trajectories, format_results_table
+    from gpa_adapt.metrics import evaluate_files, format_results_table
 
     if args.baseline:
         if not args.sequence:
             raise ConfigError("--baseline needs --sequence S (the frames the baseline runs on)")
-        from gpa_adapt.baselines import baseline_trajectory
-        from gpa_adapt.data import open_sequence
-        from gpa_adapt.trajectory_io import load_trajectory
+        from gpa_adapt.baselines import evaluate_baseline
 
-        gt = load_trajectory(args.gt, args.format).poses
-        est = baseline_trajectory(args.baseline, open_sequence(args.sequence))
-        if len(est) != len(gt):
-            raise ConfigError(
-                f"{args.gt} has {len(gt)} poses but sequence {args.sequence} has {len(est)} frames"
-            )
-        results = evaluate_trajectories(gt, est, align=args.align)
+        results = evaluate_baseline(args.baseline, args.sequence, args.gt, align=args.align, fmt=args.format)
     else:
         if not args.est:
             raise ConfigError("eval needs --est EST (a trajectory file) or --baseline NAME --sequence S")

@@ -11,6 +11,7 @@ from gpa_adapt.baselines.registry import (
     BASELINES,
     BaselineRun,
     baseline_trajectory,
+    evaluate_baseline,
     list_baselines,
     run_baseline,
 )
@@ -24,6 +25,7 @@ __all__ = [
     "VOResult",
     "baseline_trajectory",
     "constant_velocity",
+    "evaluate_baseline",
     "list_baselines",
     "opencv_vo",
     "run_baseline",

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import os
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -16,7 +17,14 @@ from gpa_adapt.errors import ConfigError, DataError
 if TYPE_CHECKING:
     from gpa_adapt.data.sequence import Sequence
 
-__all__ = ["BASELINES", "BaselineRun", "baseline_trajectory", "list_baselines", "run_baseline"]
+__all__ = [
+    "BASELINES",
+    "BaselineRun",
+    "baseline_trajectory",
+    "evaluate_baseline",
+    "list_baselines",
+    "run_baseline",
+]
 
 
 @dataclass(frozen=True)
@@ -68,3 +76,25 @@ def run_baseline(name: str, sequence: Sequence) -> BaselineRun:
 def baseline_trajectory(name: str, sequence: Sequence) -> np.ndarray:
     """Camera-to-world poses ``(N, 4, 4)`` float64 of baseline ``name`` on ``sequence``."""
     return run_baseline(name, sequence).poses
+
+
+def evaluate_baseline(
+    name: str, sequence: Any, gt_path: str | os.PathLike, *, align: str = "sim3", fmt: str | None = None
+) -> dict[str, Any]:
+    """Metrics of baseline ``name`` run on ``sequence`` (object or spec) against a trajectory file.
+
+    The same keys as :func:`gpa_adapt.metrics.evaluate_files` (``gpa-adapt eval --baseline``); the
+    file must hold one pose per frame of the sequence.
+    """
+    from gpa_adapt.data import open_sequence
+    from gpa_adapt.metrics import evaluate_trajectories
+    from gpa_adapt.trajectory_io import load_trajectory
+
+    gt = load_trajectory(gt_path, fmt).poses
+    opened = open_sequence(sequence)
+    if len(opened) != len(gt):
+        raise DataError(
+            f"{gt_path} has {len(gt)} poses but sequence {getattr(opened, 'name', sequence)!r} has "
+            f"{len(opened)} frames; a baseline is scored frame by frame"
+        )
+    return evaluate_trajectories(gt, baseline_trajectory(name, opened), align=align)
