@@ -18,7 +18,7 @@
    camera centres against the median ground-truth / predicted depth ratio). Chaining fixes each
    window's scale from depth, so a spread in this ratio becomes step-length jitter in the trajectory.
 
-    python benchmarks/stand_in_diagnosis.py           # about 3 minutes on 1 thread
+    python benchmarks/stand_in_diagnosis.py           # about 4 minutes on 1 thread
     python benchmarks/stand_in_diagnosis.py --quick   # fewer windows and iterations
     python benchmarks/stand_in_diagnosis.py --adapted runs/demo/adapted.safetensors
     python benchmarks/stand_in_diagnosis.py --checkpoint probe.safetensors   # another stand-in
