@@ -16,6 +16,7 @@ import torch.nn.functional as F
 from torch import Tensor
 
 from gpa_adapt.errors import ConfigError
+from gpa_adapt.geometry.camera import pixel_grid, pixels_to_grid
 
 __all__ = ["rotated_views"]
 
@@ -52,20 +53,15 @@ def rotated_views(
     K_crop = K_big.clone()
     K_crop[0, 2] -= (width_big - width) / 2
     K_crop[1, 2] -= (height_big - height) / 2
-    v, u = torch.meshgrid(
-        torch.arange(height, dtype=torch.float64), torch.arange(width, dtype=torch.float64), indexing="ij"
-    )
-    rays = torch.stack([u, v, torch.ones_like(u)], -1).reshape(-1, 3) @ torch.linalg.inv(K_crop).T
+    uv = pixel_grid(height, width, dtype=torch.float64).reshape(-1, 2)
+    rays = torch.cat([uv, torch.ones_like(uv[:, :1])], -1) @ torch.linalg.inv(K_crop).T
     seen = torch.einsum("sij,nj->sni", rotations.double(), rays)
     pixels = torch.einsum("ij,snj->sni", K_big, seen)
     pixels = pixels[..., :2] / pixels[..., 2:3]
-    grid = torch.stack(
-        [2 * pixels[..., 0] / (width_big - 1) - 1, 2 * pixels[..., 1] / (height_big - 1) - 1], -1
-    ).reshape(frames, height, width, 2)
-    grid = grid.to(images.dtype)
-    out_images = F.grid_sample(images, grid, mode="bilinear", padding_mode="border", align_corners=True)
+    grid = pixels_to_grid(pixels, height_big, width_big).reshape(frames, height, width, 2).to(images.dtype)
+    out_images = F.grid_sample(images, grid, mode="bilinear", padding_mode="border", align_corners=False)
     source_depth = F.grid_sample(
-        depth[:, None].to(images.dtype), grid, mode="nearest", padding_mode="border", align_corners=True
+        depth[:, None].to(images.dtype), grid, mode="nearest", padding_mode="border", align_corners=False
     )[:, 0]
     out_depth = source_depth / seen[..., 2].reshape(frames, height, width).to(images.dtype)
     out_poses = poses.double().clone()
