@@ -8,10 +8,11 @@ import pytest
 
 from gpa_adapt.losses import GPALoss
 from gpa_adapt.recipe import load_recipe
+from repo_scripts import load_script
 
 
 @pytest.fixture(scope="module")
-def benchmark(load_script):
+def benchmark():
     return load_script("benchmarks/adaptation.py")
 
 

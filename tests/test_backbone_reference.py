@@ -7,7 +7,6 @@ Track outputs (``track``, ``vis``, ``conf``, ``intermediate.track_list.*``) are 
 from __future__ import annotations
 
 import dataclasses
-import importlib.util
 import json
 from pathlib import Path
 
@@ -19,9 +18,9 @@ from torch.utils.flop_counter import FlopCounterMode
 from gpa_adapt.backbone import VGGTConfig, build_vggt, pose_encoding_to_extri_intri
 from gpa_adapt.backbone import aggregator as aggregator_module
 from gpa_adapt.errors import ConfigError, DataError
+from repo_scripts import load_script
 
 DATA = Path(__file__).parent / "data"
-BENCHMARK = Path(__file__).parents[1] / "benchmarks" / "backbone.py"
 PREFIXES = ["", "b.", "c."]
 TRACK_KEYS = ("output.track", "output.vis", "output.conf", "intermediate.track_list.")
 ATOL, RTOL = 1e-5, 1e-4
@@ -297,9 +296,7 @@ def test_feature_only_dpt_head_shape(tiny_config, reference):
 
 
 def test_benchmark_flop_formula_matches_torch_flop_counter(tiny_config):
-    spec = importlib.util.spec_from_file_location("backbone_benchmark", BENCHMARK)
-    bench = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(bench)
+    bench = load_script("benchmarks/backbone.py")
     config = tiny_config.with_heads(("camera", "depth", "point"))
     model = build_vggt(config).eval()
     images = torch.rand(2, 3, 3, 70, 56)

@@ -2,19 +2,15 @@
 
 from __future__ import annotations
 
-import importlib.util
 import json
-from pathlib import Path
 
 import torch
 
-SCRIPT = Path(__file__).parents[1] / "benchmarks" / "gpu_check.py"
+from repo_scripts import load_script
 
 
 def test_gpu_check_smoke_mode_runs_every_case_on_cpu(tmp_path):
-    spec = importlib.util.spec_from_file_location("gpu_check", SCRIPT)
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
+    module = load_script("benchmarks/gpu_check.py")
     threads = torch.get_num_threads()
     try:
         rows = module.main(["--device", "cpu", "--smoke", "--out", str(tmp_path / "rows.json")])

@@ -82,15 +82,6 @@ def corridor_window(frames: int, height: int, width: int) -> dict:
     }
 
 
-@pytest.fixture(autouse=True, scope="module")
-def single_thread():
-    """Many small ops: one intra-op thread is several times faster on a shared 2-core machine."""
-    previous = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(previous)
-
-
 @pytest.fixture(scope="module")
 def corridor() -> dict:
     return corridor_window(4, 48, 160)

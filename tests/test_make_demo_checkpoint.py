@@ -5,9 +5,11 @@ from __future__ import annotations
 import pytest
 import torch
 
+from repo_scripts import load_script
+
 
 @pytest.fixture(scope="module")
-def script(load_script):
+def script():
     return load_script("scripts/make_demo_checkpoint.py")
 
 

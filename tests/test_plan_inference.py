@@ -2,9 +2,6 @@
 
 from __future__ import annotations
 
-import importlib.util
-from pathlib import Path
-
 import pytest
 import torch
 
@@ -20,15 +17,12 @@ from gpa_adapt.plan_inference import (
     parse_memory,
     plan_inference_memory,
 )
+from repo_scripts import load_script
 
 
 def _benchmark():
     """``benchmarks/inference_memory.py``: its medium network is the one measured here."""
-    path = Path(__file__).parents[1] / "benchmarks" / "inference_memory.py"
-    spec = importlib.util.spec_from_file_location("inference_memory_benchmark", path)
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
+    return load_script("benchmarks/inference_memory.py")
 
 
 def medium_config() -> VGGTConfig:

@@ -4,9 +4,11 @@ from __future__ import annotations
 
 import pytest
 
+from repo_scripts import load_script
+
 
 @pytest.mark.slow
-def test_quick_diagnosis_runs_and_a_one_degree_error_is_pulled_back(capsys, single_thread, load_script):
+def test_quick_diagnosis_runs_and_a_one_degree_error_is_pulled_back(capsys, single_thread):
     module = load_script("benchmarks/stand_in_diagnosis.py")
     assert module.main(["--quick"]) == 0
     lines = capsys.readouterr().out.splitlines()
