@@ -1,4 +1,4 @@
-"""The trajectory metrics under a real two-process (gloo) DDP sync equal the single-process result."""
+"""Trajectory and depth metrics under a real two-process (gloo) DDP sync equal the single-process result."""
 
 from __future__ import annotations
 
@@ -11,7 +11,7 @@ import torch.distributed as dist
 import torch.multiprocessing as mp
 
 from gpa_adapt.geometry.se3 import make_se3, so3_exp
-from gpa_adapt.metrics import AbsoluteTrajectoryError, KittiOdometryError, RelativePoseError
+from gpa_adapt.metrics import AbsoluteTrajectoryError, DepthErrors, KittiOdometryError, RelativePoseError
 
 pytestmark = pytest.mark.slow
 
@@ -28,6 +28,16 @@ def trajectories(seed: int) -> tuple[torch.Tensor, torch.Tensor]:
     return est, gt
 
 
+def depth_maps(seed: int) -> tuple[torch.Tensor, torch.Tensor]:
+    """Sparse ground truth and a prediction; rank 1 has three times as many images as rank 0."""
+    gen = torch.Generator().manual_seed(seed)
+    gt = torch.rand(2 + 4 * seed, 12, 20, generator=gen, dtype=torch.float64) * 50.0
+    gt[torch.rand(gt.shape, generator=gen) < 0.7] = 0.0
+    noise = torch.randn(gt.shape, generator=gen, dtype=torch.float64)
+    pred = 0.3 * gt.clamp(min=1.0) * torch.exp(0.2 * noise)
+    return pred, gt
+
+
 def metrics():
     return [AbsoluteTrajectoryError(), RelativePoseError(), KittiOdometryError(lengths=(20.0, 40.0))]
 
@@ -40,6 +50,9 @@ def worker(rank: int, port: int, queue) -> None:
         for metric in metrics():
             metric.update(*trajectories(rank))
             out.append({k: v.item() for k, v in metric.compute().items()})
+        depth = DepthErrors()
+        depth.update(*depth_maps(rank))
+        out.append({k: v.item() for k, v in depth.compute().items()})
         if rank == 0:
             queue.put(out)
     finally:
@@ -63,6 +76,12 @@ def test_two_rank_sync_matches_single_process():
         for seed in range(2):
             metric.update(*trajectories(seed))
         expected.append({k: v.item() for k, v in metric.compute().items()})
+    depth = DepthErrors()
+    for seed in range(2):
+        depth.update(*depth_maps(seed))
+    expected.append({k: v.item() for k, v in depth.compute().items()})
+    assert expected[-1]["images"] == 8
+    assert len(result) == len(expected)
     for got, want in zip(result, expected):
         assert got.keys() == want.keys()
         for key in want:

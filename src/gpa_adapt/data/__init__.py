@@ -30,7 +30,14 @@ from gpa_adapt.data.sequence import (
     register_layout,
     truncate,
 )
-from gpa_adapt.data.transforms import KEEP_ASPECT, GeometryPlan, WindowAugment, flip_window, plan_geometry
+from gpa_adapt.data.transforms import (
+    KEEP_ASPECT,
+    GeometryPlan,
+    WindowAugment,
+    flip_window,
+    plan_geometry,
+    resize_depth_nearest,
+)
 from gpa_adapt.data.undistort import UndistortedSequence, undistort_sequence
 from gpa_adapt.data.video import VideoSequence
 from gpa_adapt.data.windows import WindowReader, check_window_fits, window_span, window_starts, windows
@@ -60,6 +67,7 @@ __all__ = [
     "parse_spec",
     "plan_geometry",
     "register_layout",
+    "resize_depth_nearest",
     "truncate",
     "undistort_sequence",
     "window_span",

@@ -37,6 +37,7 @@ __all__ = [
     "WindowAugment",
     "flip_window",
     "plan_geometry",
+    "resize_depth_nearest",
 ]
 
 KEEP_ASPECT = "keep_aspect"
@@ -104,6 +105,30 @@ class GeometryPlan:
             out = flat.new_zeros((*flat.shape[:-2], *self.out_hw))
             flat = self._crop_or_pad(flat, out)
         return flat.reshape(*lead, *flat.shape[-3:])
+
+    def apply_depth(self, depth: torch.Tensor) -> torch.Tensor:
+        """Ground-truth depth ``(..., H, W)`` -> ``(..., out_h, out_w)``: nearest neighbour, padded with 0."""
+        if self.identity:
+            return depth
+        depth = resize_depth_nearest(depth, self.scaled_hw)
+        if self.scaled_hw == self.out_hw:
+            return depth
+        return self._crop_or_pad(depth, depth.new_zeros((*depth.shape[:-2], *self.out_hw)))
+
+
+def resize_depth_nearest(depth: torch.Tensor, size: tuple[int, int]) -> torch.Tensor:
+    """Resample depth ``(..., H, W)`` to ``size = (H', W')`` by nearest neighbour at pixel centres.
+
+    Output pixel ``v`` takes source pixel ``floor((v + 0.5) * H / H')`` (the project's pixel-centre
+    convention), so every value is one that was measured: depth is never interpolated across holes
+    (0) or object edges, and sparse ground truth stays sparse.
+    """
+    size = (int(size[0]), int(size[1]))
+    if tuple(depth.shape[-2:]) == size:
+        return depth
+    flat = depth.reshape(-1, 1, *depth.shape[-2:])
+    out = F.interpolate(flat, size=size, mode="nearest-exact")
+    return out.reshape(*depth.shape[:-2], *size)
 
 
 def _target_size(source_hw: tuple[int, int], resize: Any, width: int, multiple: int) -> tuple[int, int]:

@@ -1,10 +1,20 @@
-"""Trajectory metrics: alignment, ATE / RPE / KITTI errors, torchmetrics classes, file evaluation.
+"""Trajectory and depth metrics: alignment, ATE / RPE / KITTI errors, depth errors, torchmetrics classes.
 
 Layers as in torchmetrics: ``errors`` (raw per-frame errors) -> ``functional`` (aligned pair ->
 metrics) -> ``trajectory`` (``Metric`` classes, DDP-safe states); ``evaluate`` reads files and prints.
+Depth: ``depth`` (functional, the Monodepth2 protocol) -> ``depth_metric`` (:class:`DepthErrors`).
 """
 
 from gpa_adapt.metrics.align import ALIGN_MODES, Similarity, align_trajectory, reanchor, umeyama
+from gpa_adapt.metrics.depth import (
+    DEPTH_CROPS,
+    DEPTH_METRICS,
+    DEPTH_SCALINGS,
+    depth_crop_mask,
+    depth_errors,
+    depth_valid_mask,
+)
+from gpa_adapt.metrics.depth_metric import DepthErrors
 from gpa_adapt.metrics.errors import (
     KITTI_SEGMENT_LENGTHS,
     devkit_rotation_angle,
@@ -21,14 +31,21 @@ from gpa_adapt.metrics.trajectory import AbsoluteTrajectoryError, KittiOdometryE
 
 __all__ = [
     "ALIGN_MODES",
+    "DEPTH_CROPS",
+    "DEPTH_METRICS",
+    "DEPTH_SCALINGS",
     "KITTI_SEGMENT_LENGTHS",
     "AbsoluteTrajectoryError",
+    "DepthErrors",
     "KittiOdometryError",
     "RelativePoseError",
     "Similarity",
     "align_trajectory",
     "associate",
     "associate_timestamps",
+    "depth_crop_mask",
+    "depth_errors",
+    "depth_valid_mask",
     "devkit_rotation_angle",
     "error_statistics",
     "evaluate_files",
