@@ -1,54 +1,65 @@
-"""Build ``assets/demo-clear.safetensors``: a tiny VGGT pre-trained *supervised* on clear streets.
+"""Build ``assets/demo-clear.safetensors``: a small VGGT pre-trained *supervised* on clear streets.
 
-This is the toy stand-in for VGGT's supervised pre-training: the tiny network (``VGGTConfig.preset("tiny")``
-with camera and depth heads only) learns VGGT's outputs — the 9-number pose encoding and exp-activated
-depth with an ``expp1`` confidence, in VGGT's normalised scale — from the exact ground truth of
-``clear`` synthetic sequences. ``recipes/demo.yaml`` then adapts it, self-supervised, to another preset.
+This is the stand-in for VGGT's supervised pre-training: a VGGT-shaped network (camera and depth
+heads; a point head during training) learns VGGT's outputs from the exact ground truth of ``clear``
+synthetic sequences — the 9-number pose encoding, exp-activated depth with an ``expp1``
+confidence and, as VGGT is also trained, dense point maps in frame 0's camera — in VGGT's
+normalised scale (a window's ground truth is expressed in frame 0's camera and divided by the
+window's mean valid depth). ``recipes/demo.yaml`` then adapts it, self-supervised, to another preset.
 
 Training data covers the motion a driving camera sees: every route of the renderer but the loop
 (gentle curves both ways, 90-degree junction turns, hills with pitch and roll from bumps), speed
-changes and stops, several focal lengths and principal points; windows of 3 to 6 frames with frame
-steps 1 to 3. Losses follow VGGT's recipe in spirit: L1 on every camera-head iteration (later
-iterations weigh more) with the quaternion slots weighted up (``--rotation-weight``: a degree of
-rotation moves a quaternion slot by only 0.009, so unweighted L1 is all translation and field of
-view), and the confidence-weighted depth error ``C·|d - d*| - alpha·log C``. Ground truth of a window
-is expressed in frame 0's camera and divided by the window's mean valid depth (VGGT normalises by the
-mean distance of the points to the first camera).
+changes and stops, several focal lengths and principal points; windows of ``--min-window`` to
+``--max-window`` frames with frame steps 1 to ``--max-step``.
 
-At the end the script scores the network (VGGT reading) and the constant-velocity baseline on
-held-out ``clear`` sequences of turning routes (seeds never used for training) and prints both.
+Losses (VGGT's recipe in spirit): L1 on every camera-head iteration (later iterations weigh more)
+with the quaternion slots weighted up (``--rotation-weight``: a degree of rotation moves a quaternion
+slot by only 0.009); the translation of frames 1.. once more, divided by the window's mean step
+length (``--path-weight``), because a window's steps are a few hundredths of its mean depth and
+unweighted L1 leaves them to noise (the network then predicts one translation for every frame);
+the confidence-weighted depth error ``C·|d - d*| - alpha·log C``; and the same form on the frame-0
+point maps of the point head (``--point-weight``), a dense cross-frame target: every pixel of
+frame i must be placed in frame 0's camera. The point head is dropped from the written file.
 
-``--rotation-jitter P`` (default 0, off) renders the training streets with a margin and shows a
-fraction ``P`` of the windows through cameras turned by up to ±6 deg of yaw and ±1.5 deg of pitch and
-roll per frame (:func:`gpa_adapt.synth.rotated_views.rotated_views`: exact images, depth and poses),
-so that rotation cannot be guessed from the road's appearance; ``--translation-weight`` scales the
-translation slots of the camera loss. In 12-minute probes (about 1,500 steps, 1 thread) they did
-not help: ``--rotation-jitter 0.5 --translation-weight 10`` left in-window translation at ~30x the
-constant-velocity error, as without, and rotation was worse (``benchmarks/RESULTS.md``).
+The learning curve (``--eval-every`` steps) is read on held-out windows (seeds never trained on):
+translation L1 against the best constant translation, the rank correlation of predicted and true
+distances from frame 0 inside each window, and per-window camera-centre and rotation errors as
+ratios to constant velocity (Sim(3)-fitted per window) and to no rotation.
 
-The packaged file came from ``--minutes 70 --threads 1`` on the shared 2-core sandbox (10,931 steps
-of 4 windows; 83 s of rendering first): held-out ATE 2.189 m against 1.917 m for constant velocity,
-so the target of half the constant-velocity error is *not* met (the previous file: 2.034 m). A
-wall-clock budget depends on the machine; ``--steps N`` fixes the schedule instead (the same seed
-and steps give the same weights on the same torch build and thread count).
+Training is resumable: ``--state DIR`` saves the network, the optimiser and the random streams every
+``--save-minutes`` and at the end of a sitting (``--minutes``); ``--resume`` continues exactly where
+it stopped (same settings, read from the state). ``--steps`` fixes the schedule (warm-up, cosine).
+When the last step is done the script scores the network (VGGT reading) and constant velocity on
+held-out turning streets and writes ``--out``.
+
+``--device cuda --precision bf16`` trains on a GPU (bf16 autocast, larger ``--batch``).
 
 Usage::
 
-    python scripts/make_demo_checkpoint.py [--minutes 70 | --steps 11000] [--threads 2] [--out PATH]
+    python scripts/make_demo_checkpoint.py --steps 20000 --state runs/pretrain --minutes 60
+    python scripts/make_demo_checkpoint.py --state runs/pretrain --resume --minutes 60
 """
 
 from __future__ import annotations
 
 import argparse
+import dataclasses
+import json
 import math
+import os
+import statistics
 import time
+from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 import torch
 
 from gpa_adapt.backbone import VGGTConfig, build_vggt, extri_intri_to_pose_encoding
 from gpa_adapt.backbone.loading import save_backbone
-from gpa_adapt.geometry import se3_inverse, so3_exp
+from gpa_adapt.backbone.pose_encoding import pose_encoding_to_extri_intri
+from gpa_adapt.geometry import backproject, rotation_angle, se3_inverse, so3_exp, w2c_to_window_poses
+from gpa_adapt.geometry.sim3 import umeyama
 from gpa_adapt.synth import render_sequence, rotated_views
 
 DEFAULT_OUT = Path(__file__).resolve().parents[1] / "src" / "gpa_adapt" / "assets" / "demo-clear.safetensors"
@@ -59,16 +70,72 @@ HELD_OUT = (
     "synth:clear?route=curves&frames=60&seed={seed}&size=56x168&stops=0",
 )
 HELD_OUT_SEEDS = (9001, 9002)  # training renders use seeds 100 + i, far from these
-MARGIN = (
-    8,
-    24,
-)  # rows, columns rendered around SIZE for rotation jitter (same 1:3 aspect, so one focal scale)
+CURVE_SEEDS = (9101, 9102, 9103, 9104)  # learning-curve windows, never trained on
+CURVE_WINDOW = 6
+MARGIN = (8, 24)  # rows, columns rendered around SIZE for rotation jitter (same 1:3 aspect)
 JITTER_DEG = (1.5, 6.0, 1.5)  # largest pitch (x), yaw (y), roll (z) turn of a jittered frame
+POINT_MAX_DEPTH = 80.0  # metres: farther pixels (distant facades) are left out of the point loss
+MAX_PACKAGED_BYTES = 25_000_000
+MIN_STEP = 0.01  # path-loss floor (normalised units; a moving window's step is about 0.03)
 
 
-def demo_config() -> VGGTConfig:
-    """The demo network: the tiny preset with only the camera and depth heads."""
-    return VGGTConfig.preset("tiny").with_heads(["camera", "depth"])
+@dataclass
+class Settings:
+    """Everything that defines a pre-training run; saved with the state so that a resume matches."""
+
+    steps: int = 20000
+    seed: int = 0
+    sequences: int = 24
+    frames: int = 60
+    batch: int = 4
+    lr: float = 5e-4
+    width: int = 48
+    depth: int = 6
+    heads: int = 3
+    patch: int = 14
+    layer_scale: float = 0.01
+    rotation_weight: float = 10.0
+    translation_weight: float = 1.0
+    path_weight: float = 0.0
+    point_weight: float = 0.0
+    min_window: int = 3
+    max_window: int = 6
+    max_step: int = 3
+    rotation_jitter: float = 0.0
+    device: str = "cpu"
+    precision: str = "fp32"
+
+
+def stand_in_config(settings: Settings) -> VGGTConfig:
+    """The stand-in's VGGT config: the tiny preset at ``width`` x ``depth`` (and ``patch``), camera
+    and depth heads, plus the point head when the point loss is on."""
+    tiny = VGGTConfig.preset("tiny")
+    heads = ["camera", "depth"] + (["point"] if settings.point_weight > 0 else [])
+    width, depth, patch = settings.width, settings.depth, settings.patch
+    taps = tuple(sorted({max(depth // 6, 1), depth // 3, (2 * depth) // 3, depth - 1}))
+    if len(taps) != 4:
+        taps = (1, 2, depth - 2, depth - 1)
+    dino = dataclasses.replace(
+        tiny.aggregator.patch_embed, embed_dim=width, num_heads=settings.heads, patch_size=patch
+    )
+    aggregator = dataclasses.replace(
+        tiny.aggregator, embed_dim=width, depth=depth, num_heads=settings.heads, patch_size=patch,
+        init_values=settings.layer_scale, patch_embed=dino,
+    )  # fmt: skip
+
+    def dpt(head):
+        return dataclasses.replace(head, dim_in=2 * width, patch_size=patch, intermediate_layer_idx=taps)
+
+    config = dataclasses.replace(
+        tiny,
+        embed_dim=width,
+        patch_size=patch,
+        aggregator=aggregator,
+        camera_head=dataclasses.replace(tiny.camera_head, dim_in=2 * width),
+        depth_head=dpt(tiny.depth_head),
+        point_head=dpt(tiny.point_head),
+    )
+    return config.with_heads(heads)
 
 
 def render_training_set(count: int, frames: int, seed: int, margin: bool = False) -> list:
@@ -103,6 +170,32 @@ def _jitter_rotations(frames: int, generator: torch.Generator) -> torch.Tensor:
     return so3_exp((2 * torch.rand(frames, 3, generator=generator, dtype=torch.float64) - 1) * limit)
 
 
+def window_targets(
+    frames: torch.Tensor, depth: torch.Tensor, poses: torch.Tensor, K: torch.Tensor, with_points: bool
+) -> dict[str, torch.Tensor]:
+    """VGGT-normalised ground truth of one window: poses relative to frame 0, translations and depth
+    divided by the mean valid depth. ``pose_enc (S, 9)``, ``depth (S, H, W)`` (0 = invalid), with
+    ``with_points`` ``points (S, H, W, 3)`` in frame 0's camera and ``point_valid (S, H, W)``."""
+    window = len(frames)
+    poses = se3_inverse(poses[:1].double()) @ poses.double()
+    depth = depth.double()
+    valid = depth > 0
+    scale = depth[valid].mean()
+    poses[:, :3, 3] /= scale
+    w2c = se3_inverse(poses)
+    out = {
+        "images": frames.float(),
+        "pose_enc": extri_intri_to_pose_encoding(w2c, K.double().expand(window, 3, 3), SIZE).float(),
+        "depth": (depth / scale).float(),
+    }
+    if with_points:
+        camera_points = backproject(depth / scale, K.double())
+        rotated = torch.einsum("sij,shwj->shwi", poses[:, :3, :3], camera_points)
+        out["points"] = (rotated + poses[:, None, None, :3, 3]).float()
+        out["point_valid"] = valid & (depth < POINT_MAX_DEPTH)
+    return out
+
+
 def sample_batch(
     sequences: list,
     batch: int,
@@ -110,15 +203,17 @@ def sample_batch(
     generator: torch.Generator,
     max_step: int = 3,
     rotation_jitter: float = 0.0,
+    with_points: bool = False,
 ) -> dict[str, torch.Tensor]:
     """Random windows (frame step 1 to ``max_step``) with VGGT-normalised ground truth.
 
     With ``rotation_jitter > 0`` the sequences must carry :data:`MARGIN`; that fraction of the
     windows is seen through turned cameras, the rest through the plain centre crop.
 
-    Returns ``images (B, S, 3, H, W)``, ``pose_enc (B, S, 9)``, ``depth (B, S, H, W)`` (0 = invalid).
+    Returns ``images (B, S, 3, H, W)``, ``pose_enc (B, S, 9)``, ``depth (B, S, H, W)`` (0 = invalid)
+    and, ``with_points``, ``points (B, S, H, W, 3)`` and ``point_valid (B, S, H, W)``.
     """
-    images, encodings, depths = [], [], []
+    items = []
     for _ in range(batch):
         seq = sequences[int(torch.randint(len(sequences), (1,), generator=generator))]
         step = int(torch.randint(1, max_step + 1, (1,), generator=generator))
@@ -129,92 +224,260 @@ def sample_batch(
             turned = float(torch.rand(1, generator=generator)) < rotation_jitter
             turns = _jitter_rotations(window, generator) if turned else torch.eye(3).expand(window, 3, 3)
             frames, depth, poses, K = rotated_views(frames, depth.float(), poses, K, turns, SIZE)
-            depth = depth.double()
-        poses = se3_inverse(poses[:1].double()) @ poses.double()
-        valid = depth > 0
-        scale = depth[valid].mean()
-        poses[:, :3, 3] /= scale
-        w2c = se3_inverse(poses)
-        encodings.append(extri_intri_to_pose_encoding(w2c, K.double().expand(window, 3, 3), SIZE).float())
-        depths.append((depth / scale).float())
-        images.append(frames)
-    return {"images": torch.stack(images), "pose_enc": torch.stack(encodings), "depth": torch.stack(depths)}
+        items.append(window_targets(frames, depth, poses, K, with_points))
+    return {key: torch.stack([item[key] for item in items]) for key in items[0]}
 
 
-def supervised_loss(
-    model: torch.nn.Module,
-    batch: dict[str, torch.Tensor],
-    rotation_weight: float = 10.0,
-    alpha: float = 0.2,
-    translation_weight: float = 1.0,
-) -> tuple:
-    """VGGT-style camera + confidence-weighted depth loss; returns ``(total, camera, depth)``."""
+def path_lengths(pose_enc: torch.Tensor, floor: float = MIN_STEP) -> torch.Tensor:
+    """Mean step length between consecutive camera centres of each window ``(B,)`` (encoding units),
+    at least ``floor``: a window of a stopped car has no path to divide by."""
+    centres = encoding_poses(pose_enc)[..., :3, 3]
+    return (centres[:, 1:] - centres[:, :-1]).norm(dim=-1).mean(1).clamp_min(floor)
+
+
+def encoding_poses(pose_enc: torch.Tensor) -> torch.Tensor:
+    """``(B, S, 9)`` encodings -> camera-to-world ``(B, S, 4, 4)`` relative to frame 0 (float64)."""
+    extrinsics, _ = pose_encoding_to_extri_intri(pose_enc.detach().double(), SIZE)
+    row = torch.zeros(*extrinsics.shape[:-2], 1, 4, dtype=extrinsics.dtype, device=extrinsics.device)
+    row[..., 0, 3] = 1.0
+    return w2c_to_window_poses(torch.cat([extrinsics, row], dim=-2))
+
+
+def confident_error(error: torch.Tensor, conf: torch.Tensor, valid: torch.Tensor, alpha: float) -> torch.Tensor:
+    """VGGT's aleatoric form ``mean_valid(C·e - alpha·log C)``."""
+    return (conf * error - alpha * torch.log(conf))[valid].mean()
+
+
+def pretrain_loss(
+    model: torch.nn.Module, batch: dict[str, torch.Tensor], settings: Settings, alpha: float = 0.2
+) -> tuple[torch.Tensor, dict[str, float]]:
+    """The supervised loss of a batch; returns ``(total, {camera, path, depth, point})``."""
     out = model(batch["images"])
     target = batch["pose_enc"]
-    slot_weight = torch.ones(target.shape[-1])
-    slot_weight[0:3] = translation_weight
-    slot_weight[3:7] = rotation_weight
+    slot_weight = torch.ones(target.shape[-1], device=target.device)
+    slot_weight[0:3] = settings.translation_weight
+    slot_weight[3:7] = settings.rotation_weight
     iterations = out["pose_enc_list"]
     weights = [0.6 ** (len(iterations) - 1 - i) for i in range(len(iterations))]
-    camera = sum(w * ((p - target).abs() * slot_weight).mean() for w, p in zip(weights, iterations))
+    camera = sum(w * ((p.float() - target).abs() * slot_weight).mean() for w, p in zip(weights, iterations))
     camera = camera / sum(weights)
-    depth, conf = out["depth"][..., 0], out["depth_conf"]
+    total = 5.0 * camera
+    parts = {"camera": float(camera.detach())}
+    if settings.path_weight > 0:
+        step = path_lengths(target).float()
+        relative = [
+            ((p[:, 1:, :3].float() - target[:, 1:, :3]).abs().sum(-1).mean(1) / step).mean() for p in iterations
+        ]
+        path = sum(w * r for w, r in zip(weights, relative)) / sum(weights)
+        total = total + settings.path_weight * path
+        parts["path"] = float(path.detach())
     valid = batch["depth"] > 0
-    err = (depth - batch["depth"]).abs()
-    depth_loss = (conf * err - alpha * torch.log(conf))[valid].mean()
-    return 5.0 * camera + depth_loss, camera.detach(), depth_loss.detach()
+    depth = confident_error(
+        (out["depth"][..., 0].float() - batch["depth"]).abs(), out["depth_conf"].float(), valid, alpha
+    )
+    total = total + depth
+    parts["depth"] = float(depth.detach())
+    if settings.point_weight > 0:
+        error = (out["world_points"].float() - batch["points"]).norm(dim=-1)
+        point = confident_error(error, out["world_points_conf"].float(), batch["point_valid"], alpha)
+        total = total + settings.point_weight * point
+        parts["point"] = float(point.detach())
+    return total, parts
+
+
+def _rank(x: torch.Tensor) -> torch.Tensor:
+    return x.argsort().argsort().double()
+
+
+def spearman(a: torch.Tensor, b: torch.Tensor) -> float:
+    """Rank correlation of two 1-D tensors (0 when either is constant)."""
+    ra, rb = _rank(a), _rank(b)
+    ra, rb = ra - ra.mean(), rb - rb.mean()
+    denominator = float(ra.norm() * rb.norm())
+    return float((ra * rb).sum()) / denominator if denominator > 0 else 0.0
+
+
+def window_errors(poses: torch.Tensor, truth: torch.Tensor) -> tuple[float, float]:
+    """``(S, 4, 4)`` vs truth (frame 0 = I) -> (Sim(3) camera-centre RMSE, mean rotation error deg)."""
+    est, gt = poses[:, :3, 3].double(), truth[:, :3, 3].double()
+    aligned = umeyama(est, gt).apply_points(est) if float(est.std(0).norm()) > 1e-9 else est.mean(0)
+    centre = float(((aligned - gt) ** 2).sum(-1).mean().sqrt())
+    rel = poses[1:, :3, :3].double().transpose(-1, -2) @ truth[1:, :3, :3].double()
+    return centre, float(torch.rad2deg(rotation_angle(rel)).mean())
+
+
+def constant_velocity_window(length: int) -> torch.Tensor:
+    """Identity rotations and equal steps along z: ``(length, 4, 4)``."""
+    poses = torch.eye(4, dtype=torch.float64).repeat(length, 1, 1)
+    poses[:, 2, 3] = torch.arange(length, dtype=torch.float64)
+    return poses
+
+
+class LearningCurve:
+    """Held-out windows (:data:`CURVE_SEEDS`, every 3rd start) and the in-window geometry metrics."""
+
+    def __init__(self, frames: int = 60) -> None:
+        self.windows: list[dict[str, torch.Tensor]] = []
+        for i, seed in enumerate(CURVE_SEEDS):
+            route = ("junctions", "curves")[i % 2]
+            seq = render_sequence("clear", frames, size=SIZE, seed=seed, route=route, stops=0)
+            for start in range(0, frames - CURVE_WINDOW + 1, 3):
+                idx = torch.arange(start, start + CURVE_WINDOW)
+                item = window_targets(seq.images[idx], seq.depth[idx], seq.gt_poses[idx], seq.K, False)
+                item["truth"] = se3_inverse(seq.gt_poses[idx[:1]].double()) @ seq.gt_poses[idx].double()
+                self.windows.append(item)
+        translations = torch.stack([w["pose_enc"][1:, :3] for w in self.windows])
+        self.constant = translations.reshape(-1, 3).median(0).values
+        self.constant_l1 = float((translations - self.constant).abs().mean())
+
+    @torch.no_grad()
+    def measure(self, model: torch.nn.Module, device: str = "cpu") -> dict[str, float]:
+        """``t_l1`` (vs ``t_l1_constant``), ``order_rho``, ``centre_ratio``, ``rotation_ratio``."""
+        was_training = model.training
+        model.eval()
+        rows: dict[str, list[float]] = {k: [] for k in ("t_l1", "rho", "centre", "cv", "rot", "rot0")}
+        for j in range(0, len(self.windows), 8):
+            chunk = self.windows[j : j + 8]
+            encodings = model(torch.stack([w["images"] for w in chunk]).to(device))["pose_enc"].float().cpu()
+            for w, encoding, poses in zip(chunk, encodings, encoding_poses(encodings)):
+                truth = w["truth"]
+                rows["t_l1"].append(float((encoding[1:, :3] - w["pose_enc"][1:, :3]).abs().mean()))
+                rows["rho"].append(spearman(poses[1:, :3, 3].norm(dim=-1), truth[1:, :3, 3].norm(dim=-1)))
+                centre, rot = window_errors(poses, truth)
+                rows["centre"].append(centre)
+                rows["rot"].append(rot)
+                rows["cv"].append(window_errors(constant_velocity_window(len(truth)), truth)[0])
+                rows["rot0"].append(float(torch.rad2deg(rotation_angle(truth[1:, :3, :3])).mean()))
+        model.train(was_training)
+        mean = {k: statistics.mean(v) for k, v in rows.items()}
+        return {
+            "t_l1": mean["t_l1"],
+            "t_l1_constant": self.constant_l1,
+            "order_rho": mean["rho"],
+            "centre_ratio": mean["centre"] / mean["cv"],
+            "rotation_ratio": mean["rot"] / mean["rot0"],
+        }
+
+
+def learning_rate_factor(step: int, steps: int, warmup: int = 200) -> float:
+    """Linear warm-up, then cosine to 2 % over the schedule of ``steps``."""
+    progress = min(step / max(steps, 1), 1.0)
+    return min(1.0, (step + 1) / warmup) * (0.02 + 0.98 * 0.5 * (1 + math.cos(math.pi * progress)))
+
+
+class TrainState:
+    """Network, optimiser, step and random streams of a run, saved atomically to ``DIR/state.pt``.
+
+    The file holds tensors and plain containers only, so it loads with ``weights_only=True``.
+    """
+
+    def __init__(self, directory: Path | None) -> None:
+        self.directory = directory
+        self.path = directory / "state.pt" if directory else None
+
+    def save(self, model, optimizer, step: int, generator: torch.Generator, settings: Settings) -> None:
+        if self.path is None:
+            return
+        self.directory.mkdir(parents=True, exist_ok=True)
+        payload = {
+            "settings": dataclasses.asdict(settings),
+            "step": step,
+            "model": model.state_dict(),
+            "optimizer": optimizer.state_dict(),
+            "generator": generator.get_state(),
+            "torch_rng": torch.get_rng_state(),
+        }
+        temporary = self.path.with_name(f".{self.path.name}.{os.getpid()}.tmp")
+        torch.save(payload, temporary)
+        os.replace(temporary, self.path)
+
+    def load(self) -> dict[str, Any]:
+        if self.path is None or not self.path.is_file():
+            raise SystemExit(f"--resume: no saved state at {self.path}")
+        return torch.load(self.path, map_location="cpu", weights_only=True)
 
 
 def train(
-    minutes: float | None,
-    seed: int,
-    sequences: int,
-    frames: int,
-    batch: int = 4,
-    lr: float = 5e-4,
-    rotation_weight: float = 10.0,
+    settings: Settings,
+    state_dir: Path | None = None,
+    resume: bool = False,
+    minutes: float | None = None,
+    eval_every: int = 500,
     log_every: int = 100,
-    steps: int | None = None,
-    rotation_jitter: float = 0.0,
-    translation_weight: float = 1.0,
-) -> torch.nn.Module:
-    """Pre-train the demo network for ``steps`` steps or else a wall-clock budget of ``minutes``
-    (cosine LR over either); returns it in eval mode."""
-    torch.manual_seed(seed)
-    generator = torch.Generator().manual_seed(seed)
+    save_minutes: float = 5.0,
+    curve_frames: int = 60,
+    sitting_steps: int | None = None,
+) -> tuple[torch.nn.Module, bool]:
+    """Pre-train (or continue) for this sitting (``minutes`` of wall clock or ``sitting_steps``
+    steps, whichever ends first); returns ``(model in eval mode, schedule finished)``."""
+    state = TrainState(state_dir)
+    saved = state.load() if resume else None
+    if saved is not None:
+        settings = Settings(**saved["settings"])
+    device = torch.device(settings.device)
+    torch.manual_seed(settings.seed)
+    generator = torch.Generator().manual_seed(settings.seed)
     t0 = time.time()
-    data = render_training_set(sequences, frames, seed=100 + seed, margin=rotation_jitter > 0)
-    print(f"rendered {sequences} x {frames} frames in {time.time() - t0:.0f} s", flush=True)
-    model = build_vggt(demo_config())
-    model.train()
-    optimizer = torch.optim.AdamW(model.parameters(), lr=lr, weight_decay=0.01)
-    budget = (minutes or 0.0) * 60.0
-    start = time.time()
+    data = render_training_set(
+        settings.sequences, settings.frames, seed=100 + settings.seed, margin=settings.rotation_jitter > 0
+    )
+    curve = LearningCurve(curve_frames)
+    print(f"rendered {settings.sequences} x {settings.frames} frames in {time.time() - t0:.0f} s", flush=True)
+    model = build_vggt(stand_in_config(settings)).to(device)
+    optimizer = torch.optim.AdamW(model.parameters(), lr=settings.lr, weight_decay=0.01)
     step = 0
-    while (step < steps) if steps else (time.time() - start < budget):
-        progress = step / steps if steps else (time.time() - start) / budget
-        factor = min(1.0, (step + 1) / 200) * (0.02 + 0.98 * 0.5 * (1 + math.cos(math.pi * progress)))
+    if saved is not None:
+        model.load_state_dict(saved["model"])
+        optimizer.load_state_dict(saved["optimizer"])
+        generator.set_state(saved["generator"])
+        torch.set_rng_state(saved["torch_rng"])
+        step = int(saved["step"])
+        print(f"resumed from {state.path} at step {step} of {settings.steps}", flush=True)
+    parameters = sum(p.numel() for p in model.parameters())
+    print(f"network: {parameters:,} parameters ({json.dumps(dataclasses.asdict(settings))})", flush=True)
+    model.train()
+    autocast = torch.autocast(device.type, dtype=torch.bfloat16, enabled=settings.precision == "bf16")
+    start = last_save = time.time()
+    budget = (minutes or 0.0) * 60.0
+    curve_path = state_dir / "curve.csv" if state_dir else None
+    with_points = settings.point_weight > 0
+    last_step = min(settings.steps, step + sitting_steps) if sitting_steps else settings.steps
+    while step < last_step and not (budget and time.time() - start >= budget):
         for group in optimizer.param_groups:
-            group["lr"] = lr * factor
-        window = int(torch.randint(3, 7, (1,), generator=generator))
-        windows = sample_batch(data, batch, window, generator, rotation_jitter=rotation_jitter)
-        total, camera, depth = supervised_loss(
-            model, windows, rotation_weight, translation_weight=translation_weight
+            group["lr"] = settings.lr * learning_rate_factor(step, settings.steps)
+        window = int(torch.randint(settings.min_window, settings.max_window + 1, (1,), generator=generator))
+        batch = sample_batch(
+            data, settings.batch, window, generator, settings.max_step, settings.rotation_jitter, with_points
         )
+        batch = {key: value.to(device) for key, value in batch.items()}
+        with autocast:
+            total, parts = pretrain_loss(model, batch, settings)
         optimizer.zero_grad(set_to_none=True)
         total.backward()
         torch.nn.utils.clip_grad_norm_(model.parameters(), 1.0)
         optimizer.step()
         if step % log_every == 0:
-            elapsed = time.time() - start
-            print(
-                f"step {step:6d}  {elapsed:6.0f} s  lr {lr * factor:.2e}  "
-                f"camera {camera:.4f}  depth {depth:.4f}",
-                flush=True,
-            )
+            losses = "  ".join(f"{k} {v:.4f}" for k, v in parts.items())
+            print(f"step {step:6d}  {time.time() - start:6.0f} s  {losses}", flush=True)
+        if step % eval_every == 0 or step == settings.steps - 1:
+            with autocast:
+                measured = curve.measure(model, settings.device)
+            print("curve " + json.dumps({"step": step, **{k: round(v, 4) for k, v in measured.items()}}), flush=True)
+            if curve_path is not None:
+                curve_path.parent.mkdir(parents=True, exist_ok=True)
+                header = not curve_path.exists()
+                with curve_path.open("a") as handle:
+                    if header:
+                        handle.write("step," + ",".join(measured) + "\n")
+                    handle.write(f"{step}," + ",".join(f"{v:.6f}" for v in measured.values()) + "\n")
         step += 1
-    print(f"{step} steps in {time.time() - start:.0f} s", flush=True)
-    return model.eval()
+        if time.time() - last_save >= save_minutes * 60.0:
+            state.save(model, optimizer, step, generator, settings)
+            last_save = time.time()
+    state.save(model, optimizer, step, generator, settings)
+    finished = step >= settings.steps
+    print(f"step {step} of {settings.steps} after {time.time() - start:.0f} s this sitting", flush=True)
+    return model.eval(), finished
 
 
 def score_held_out(model: torch.nn.Module) -> dict[str, float]:
@@ -226,59 +489,87 @@ def score_held_out(model: torch.nn.Module) -> dict[str, float]:
 
     specs = [spec.format(seed=s) for spec in HELD_OUT for s in HELD_OUT_SEEDS]
     recipe = load_recipe("bench", ["heads.mode=vggt", "eval.plot=false"])
-    module = GPAModule(recipe, model=model)
+    module = GPAModule(recipe, model=model.cpu())
     network = evaluate_model(module, specs, recipe.eval)
     baselines, _ = evaluate_baselines(specs, ["constant_velocity"], recipe.eval.align)
     return {"network": network["ate_rmse"], "constant_velocity": baselines["constant_velocity"]["ate_rmse"]}
 
 
-def main(argv: list[str] | None = None) -> Path:
-    """Command-line entry point; returns the written path."""
+def packaged_network(model: torch.nn.Module) -> torch.nn.Module:
+    """The network as packaged: camera and depth heads only (the point head served pre-training)."""
+    config = model.config.with_heads(["camera", "depth"])
+    packaged = build_vggt(config)
+    packaged.load_state_dict({k: v for k, v in model.state_dict().items() if not k.startswith("point_head.")})
+    return packaged.eval()
+
+
+def write_checkpoint(model: torch.nn.Module, out: Path) -> int:
+    """Write the packaged network, in float16 when float32 would exceed :data:`MAX_PACKAGED_BYTES`."""
+    packaged = packaged_network(model)
+    nbytes = sum(t.numel() * t.element_size() for t in packaged.state_dict().values())
+    dtype = torch.float16 if nbytes > MAX_PACKAGED_BYTES else None
+    out.parent.mkdir(parents=True, exist_ok=True)
+    return save_backbone(packaged, out, dtype=dtype)
+
+
+def parse_args(argv: list[str] | None) -> argparse.Namespace:
+    defaults = Settings()
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--minutes", type=float, default=70.0, help="training wall-clock budget (default 70)")
-    parser.add_argument("--steps", type=int, help="train exactly this many steps instead of --minutes")
-    parser.add_argument("--sequences", type=int, default=24, help="clear sequences to render (default 24)")
-    parser.add_argument("--frames", type=int, default=60, help="frames per sequence (default 60)")
-    parser.add_argument("--batch", type=int, default=4, help="windows per step (default 4)")
-    parser.add_argument("--lr", type=float, default=5e-4, help="peak learning rate (default 5e-4)")
-    parser.add_argument(
-        "--rotation-weight", type=float, default=10.0, help="quaternion slot weight (default 10)"
-    )
-    parser.add_argument(
-        "--translation-weight", type=float, default=1.0, help="translation slot weight (default 1)"
-    )
-    parser.add_argument(
-        "--rotation-jitter",
-        type=float,
-        default=0.0,
-        help="fraction of windows seen through turned cameras (default 0: off)",
-    )
-    parser.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
-    parser.add_argument("--threads", type=int, default=2, help="torch CPU threads (default 2)")
-    parser.add_argument("--out", type=Path, default=DEFAULT_OUT, help=f"output file (default {DEFAULT_OUT})")
+    add = parser.add_argument
+    add("--steps", type=int, default=defaults.steps, help=f"schedule length (default {defaults.steps})")
+    add("--minutes", type=float, help="stop this sitting after this many minutes (state is saved)")
+    add("--state", type=Path, help="folder for the resumable state and the learning curve")
+    add("--resume", action="store_true", help="continue the run saved in --state")
+    add("--save-minutes", type=float, default=5.0, help="save the state this often (default 5)")
+    add("--eval-every", type=int, default=500, help="learning-curve row every N steps (default 500)")
+    add("--sequences", type=int, default=defaults.sequences, help="clear sequences to render")
+    add("--frames", type=int, default=defaults.frames, help="frames per sequence")
+    add("--batch", type=int, default=defaults.batch, help="windows per step")
+    add("--lr", type=float, default=defaults.lr, help="peak learning rate")
+    add("--width", type=int, default=defaults.width, help="embedding width")
+    add("--depth", type=int, default=defaults.depth, help="aggregator depth (frame + global pairs)")
+    add("--heads", type=int, default=defaults.heads, help="attention heads")
+    add("--patch", type=int, default=defaults.patch, help="patch size (pixels)")
+    add("--layer-scale", type=float, default=defaults.layer_scale, help="aggregator LayerScale init")
+    add("--rotation-weight", type=float, default=defaults.rotation_weight, help="quaternion slot weight")
+    add("--translation-weight", type=float, default=defaults.translation_weight, help="translation slot weight")
+    add("--path-weight", type=float, default=defaults.path_weight, help="translation / mean step loss weight")
+    add("--point-weight", type=float, default=defaults.point_weight, help="frame-0 point-map loss weight")
+    add("--min-window", type=int, default=defaults.min_window, help="shortest training window")
+    add("--max-window", type=int, default=defaults.max_window, help="longest training window")
+    add("--max-step", type=int, default=defaults.max_step, help="largest frame step inside a window")
+    add("--rotation-jitter", type=float, default=0.0, help="fraction of windows seen through turned cameras")
+    add("--seed", type=int, default=defaults.seed, help="random seed")
+    add("--device", default=defaults.device, help="cpu or cuda")
+    add("--precision", choices=("fp32", "bf16"), default=defaults.precision, help="bf16 = autocast")
+    add("--threads", type=int, default=2, help="torch CPU threads (default 2)")
+    add("--out", type=Path, default=DEFAULT_OUT, help=f"output file (default {DEFAULT_OUT})")
     args = parser.parse_args(argv)
+    if args.resume and args.state is None:
+        parser.error("--resume needs --state DIR")
+    return args
+
+
+def main(argv: list[str] | None = None) -> Path | None:
+    """Command-line entry point; returns the written path (None while the schedule is unfinished)."""
+    args = parse_args(argv)
     torch.set_num_threads(args.threads)
-    model = train(
-        args.minutes,
-        args.seed,
-        args.sequences,
-        args.frames,
-        args.batch,
-        args.lr,
-        args.rotation_weight,
-        steps=args.steps,
-        rotation_jitter=args.rotation_jitter,
-        translation_weight=args.translation_weight,
+    fields = {f.name for f in dataclasses.fields(Settings)}
+    settings = Settings(**{k: v for k, v in vars(args).items() if k in fields})
+    model, finished = train(
+        settings, args.state, args.resume, args.minutes, args.eval_every, save_minutes=args.save_minutes
     )
-    scores = score_held_out(model)
+    if not finished:
+        print(f"schedule unfinished: continue with --state {args.state} --resume", flush=True)
+        return None
+    scores = score_held_out(packaged_network(model))
     print(
         f"held-out clear turning routes, ATE rmse: network {scores['network']:.3f} m, "
         f"constant velocity {scores['constant_velocity']:.3f} m "
         f"(ratio {scores['network'] / scores['constant_velocity']:.2f})",
         flush=True,
     )
-    args.out.parent.mkdir(parents=True, exist_ok=True)
-    size = save_backbone(model, args.out)
+    size = write_checkpoint(model, args.out)
     print(f"wrote {args.out} ({size / 1e6:.1f} MB)")
     return args.out
 

@@ -34,3 +34,81 @@ def test_plain_windows_keep_the_unmargined_path(script):
     batch = script.sample_batch(data, 1, 3, torch.Generator().manual_seed(0))
     assert batch["images"].shape == (1, 3, 3, *script.SIZE)
     torch.testing.assert_close(batch["pose_enc"][0, 0, :7], torch.tensor([0.0, 0, 0, 0, 0, 0, 1]))
+
+
+def test_frame0_point_maps_land_on_frame0_depth(script):
+    """A pixel of frame i placed in frame 0's camera by the point target projects onto frame 0 at
+    the depth frame 0 sees there (static scene, exact GT): the dense cross-frame target is right."""
+    from gpa_adapt.geometry import project
+
+    seq = script.render_training_set(1, 6, seed=100)[0]
+    target = script.window_targets(seq.images[:4], seq.depth[:4], seq.gt_poses[:4], seq.K, True)
+    scale = seq.depth[:4][seq.depth[:4] > 0].double().mean()
+    points = target["points"][3].double()
+    valid = target["point_valid"][3] & ~seq.dynamic_mask[3].bool()
+    uv, z = project(points[valid], seq.K.double())
+    height, width = script.SIZE
+    inside = (uv[:, 0] > 0) & (uv[:, 0] < width - 1) & (uv[:, 1] > 0) & (uv[:, 1] < height - 1) & (z > 0)
+    u, v = uv[inside, 0].round().long(), uv[inside, 1].round().long()
+    frame0 = seq.depth[0].double()[v, u] / scale
+    seen = frame0 > 0
+    relative = ((z[inside][seen] - frame0[seen]).abs() / frame0[seen]).median()
+    assert inside.float().mean() > 0.5
+    assert float(relative) < 0.03  # nearest-pixel lookup; occlusions are the minority
+    # frame 0's own points are its back-projected (normalised) depth
+    own = target["points"][0][target["point_valid"][0]]
+    torch.testing.assert_close(own[:, 2], target["depth"][0][target["point_valid"][0]])
+
+
+def test_path_loss_divides_by_the_windows_step(script):
+    data = script.render_training_set(1, 12, seed=100)
+    batch = script.sample_batch(data, 2, 4, torch.Generator().manual_seed(1))
+    steps = script.path_lengths(batch["pose_enc"])
+    centres = script.encoding_poses(batch["pose_enc"])[..., :3, 3]
+    direct = (centres[:, 1:] - centres[:, :-1]).norm(dim=-1).mean(1)
+    torch.testing.assert_close(steps, direct.clamp_min(script.MIN_STEP))
+    assert bool((steps >= script.MIN_STEP).all())
+
+
+def test_point_head_trains_and_is_dropped_from_the_packaged_file(script, tmp_path):
+    settings = script.Settings(point_weight=1.0)
+    assert "point" in script.stand_in_config(settings).heads
+    model = script.build_vggt(script.stand_in_config(settings))
+    path = tmp_path / "stand-in.safetensors"
+    script.write_checkpoint(model, path)
+    from gpa_adapt.backbone import load_backbone
+
+    loaded = load_backbone(path)
+    assert loaded.point_head is None and loaded.camera_head is not None and loaded.depth_head is not None
+    torch.testing.assert_close(
+        loaded.aggregator.state_dict()["camera_token"], model.aggregator.state_dict()["camera_token"]
+    )
+
+
+def test_resumed_pre_training_equals_the_uninterrupted_run(script, tmp_path, monkeypatch):
+    """Two steps, save, two more after --resume == four steps straight (same weights, bit for bit)."""
+    monkeypatch.setattr(script, "CURVE_SEEDS", (9101,))
+    tiny = {"steps": 4, "sequences": 1, "frames": 10, "batch": 1, "point_weight": 1.0, "path_weight": 1.0}
+    settings = script.Settings(**tiny, max_window=3)
+    straight, done = script.train(settings, tmp_path / "a", eval_every=100, curve_frames=10)
+    assert done
+    script.train(settings, tmp_path / "b", sitting_steps=2, eval_every=100, curve_frames=10)
+    saved = torch.load(tmp_path / "b" / "state.pt", weights_only=True)
+    assert saved["step"] == 2
+    resumed, done = script.train(settings, tmp_path / "b", resume=True, eval_every=100, curve_frames=10)
+    assert done
+    for (name, a), (_, b) in zip(straight.state_dict().items(), resumed.state_dict().items()):
+        torch.testing.assert_close(a, b, rtol=0, atol=0, msg=name)
+    assert (tmp_path / "a" / "curve.csv").read_text().startswith("step,t_l1,t_l1_constant,order_rho")
+
+
+def test_bf16_autocast_smoke_step(script):
+    """The GPU path's precision runs on the CPU too (one step, finite loss)."""
+    settings = script.Settings(batch=1, precision="bf16", point_weight=1.0, path_weight=1.0)
+    data = script.render_training_set(1, 8, seed=100)
+    model = script.build_vggt(script.stand_in_config(settings))
+    batch = script.sample_batch(data, 1, 3, torch.Generator().manual_seed(0), with_points=True)
+    with torch.autocast("cpu", dtype=torch.bfloat16):
+        total, parts = script.pretrain_loss(model, batch, settings)
+    total.backward()
+    assert torch.isfinite(total) and set(parts) == {"camera", "path", "depth", "point"}

@@ -218,6 +218,10 @@ def _check_values(recipe: Recipe) -> None:
         )
     if recipe.heads.mode not in ("gpa", "vggt"):
         raise ConfigError(f"recipe key heads.mode={recipe.heads.mode!r}; expected 'gpa' or 'vggt'")
+    if recipe.heads.depth_reading not in ("monodepth2", "vggt"):
+        raise ConfigError(
+            f"recipe key heads.depth_reading={recipe.heads.depth_reading!r}; expected 'monodepth2' or 'vggt'"
+        )
     if recipe.data.window < 2:
         raise ConfigError(f"recipe key data.window={recipe.data.window}: a window needs at least 2 frames")
     if recipe.trainer.checkpoint_every_n_steps < 0:

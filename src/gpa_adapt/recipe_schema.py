@@ -60,13 +60,17 @@ class BackboneSection:
 class HeadsSection:
     """How the camera/depth outputs are read (``mode: gpa`` or VGGT's own ``mode: vggt``).
 
-    ``min_depth``/``max_depth`` bound the Monodepth2 inverse-depth mapping (metres);
-    ``focal_range`` bounds the predicted focal lengths to ``f_data * (1 ± range)`` (log-symmetric);
-    ``principal_range`` bounds the principal point to ``c_data ± range * (W, H)``;
-    ``init_fov_deg`` is the horizontal field of view a fresh camera head starts at.
+    ``depth_reading`` is how the GPA depth branch reads the depth head: ``monodepth2`` (the paper's
+    normalised inverse depth, for fresh heads) or ``vggt`` (the head's own depth, clamped: a
+    pretrained head keeps the depth it was trained to give); ``min_depth``/``max_depth`` bound
+    either reading (network units); ``focal_range`` bounds the predicted focal lengths to
+    ``f_data * (1 ± range)`` (log-symmetric); ``principal_range`` bounds the principal point to
+    ``c_data ± range * (W, H)``; ``init_fov_deg`` is the horizontal field of view a fresh camera
+    head starts at.
     """
 
     mode: str = "gpa"
+    depth_reading: str = "monodepth2"
     min_depth: float = 0.1
     max_depth: float = 100.0
     focal_range: float = 0.25

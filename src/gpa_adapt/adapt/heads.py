@@ -22,6 +22,11 @@ confidence ``C = 1 + e^c``: the Monodepth2 normalised inverse depth is
 metric ``depth = 1/disp``. The sign keeps VGGT's ordering (a larger ``d`` is a farther pixel), so a
 pretrained depth head (``backbone.init: full``) starts from a monotone warp of its own depth.
 
+With ``heads.depth_reading: vggt`` the depth branch reads the head as VGGT does instead,
+``depth = clamp(d, min_depth, max_depth)``: the Monodepth2 warp above compresses a pretrained head's
+depth range (normalised depths 0.3..3 come out as 0.65..1.96), so the view synthesis of a pretrained
+network (``backbone.init: full``) would start from distorted geometry; :func:`vggt_depth`.
+
 A fresh camera head (:func:`init_fresh_camera_head`) starts at identity motion: the last layer of
 its pose MLP is zero and its bias is ``(0, 0, 0, 0, 0, 0, 1/n, fov_h/n, fov_w/n)`` for ``n``
 refinement iterations (the head sums one delta per iteration), i.e. identity rotation, zero
@@ -38,16 +43,19 @@ import torch
 from torch import Tensor, nn
 
 from gpa_adapt.backbone.pose_encoding import pose_encoding_to_extri_intri
+from gpa_adapt.errors import ConfigError
 from gpa_adapt.geometry import make_se3, quaternion_to_matrix, w2c_to_window_poses
 from gpa_adapt.recipe import HeadsSection
 
 __all__ = [
+    "DEPTH_READINGS",
     "BranchOutput",
     "gpa_camera",
     "gpa_depth",
     "init_fresh_camera_head",
     "read_heads",
     "vggt_camera",
+    "vggt_depth",
 ]
 
 
@@ -118,6 +126,19 @@ def gpa_depth(depth_raw: Tensor, min_depth: float, max_depth: float) -> tuple[Te
     return 1.0 / disp, disp
 
 
+def vggt_depth(depth_raw: Tensor, min_depth: float, max_depth: float) -> tuple[Tensor, Tensor]:
+    """Depth-head channel ``d`` ``(B, S, H, W[, 1])`` read as VGGT does, clamped to the range ->
+    ``(depth, disp)`` ``(B, S, H, W)``."""
+    if depth_raw.shape[-1] == 1 and depth_raw.dim() == 5:
+        depth_raw = depth_raw[..., 0]
+    depth = depth_raw.float().clamp(min_depth, max_depth)
+    return depth, 1.0 / depth
+
+
+DEPTH_READINGS = {"monodepth2": gpa_depth, "vggt": vggt_depth}
+"""``heads.depth_reading`` -> the function reading the depth head's first channel."""
+
+
 def vggt_camera(encoding: Tensor, image_hw: tuple[int, int]) -> tuple[Tensor, Tensor]:
     """VGGT's own reading: window poses ``(B, S, 4, 4)`` (frame 0 = I) and frame-0 K ``(B, 3, 3)``."""
     extrinsics, intrinsics = pose_encoding_to_extri_intri(encoding.float(), image_hw)
@@ -150,7 +171,12 @@ def read_heads(
     if intrinsics is None:
         intrinsics = vggt_camera(encoding.detach(), image_hw)[1]
     poses, K = gpa_camera(encoding, image_hw, intrinsics, heads.focal_range, heads.principal_range)
-    depth, disp = gpa_depth(depth_raw, heads.min_depth, heads.max_depth)
+    reading = DEPTH_READINGS.get(heads.depth_reading)
+    if reading is None:
+        raise ConfigError(
+            f"heads.depth_reading must be one of {sorted(DEPTH_READINGS)}, got {heads.depth_reading!r}"
+        )
+    depth, disp = reading(depth_raw, heads.min_depth, heads.max_depth)
     return BranchOutput(poses, K, depth, disp, conf)
 
 
