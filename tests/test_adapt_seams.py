@@ -1,6 +1,6 @@
 """The seams of the one-path design: the memory plan freezes what training freezes, ``fit``,
 ``validate`` and the callback report the same numbers, the caller's network is never changed, and the
-deprecated names still work (with a warning)."""
+pre-release names are gone (0.1.0 keeps no deprecation shims)."""
 
 from __future__ import annotations
 
@@ -89,22 +89,27 @@ def test_the_callers_network_is_never_modified():
 
 
 @pytest.mark.parametrize("old", ["gpa_adapt.module", "gpa_adapt.heads", "gpa_adapt.sampling"])
-def test_deprecated_modules_warn_and_still_work(old):
+def test_moved_modules_are_gone(old):
     sys.modules.pop(old, None)
-    with pytest.warns(DeprecationWarning, match=old):
-        module = importlib.import_module(old)
-    assert module.__all__ and all(hasattr(module, n) for n in module.__all__)
+    with pytest.raises(ModuleNotFoundError):
+        importlib.import_module(old)
 
 
-def test_deprecated_data_size_key_and_keyword():
-    with pytest.warns(DeprecationWarning, match="data.window"):
-        recipe = load_recipe("tiny", ["data.size=4"])
-    assert recipe.data.window == 4
+def test_old_names_are_gone():
+    import gpa_adapt.data
+    import gpa_adapt.inference
+    import gpa_adapt.metrics
     from gpa_adapt.data import open_sequence, windows
+    from gpa_adapt.errors import ConfigError
 
-    with pytest.warns(DeprecationWarning, match="window="):
-        first = next(iter(windows(open_sequence(SPEC), size=3)))
-    assert first["images"].shape[0] == 3
+    assert not hasattr(gpa_adapt.metrics, "reanchor")
+    assert not hasattr(gpa_adapt.inference, "backproject")
+    with pytest.raises(AttributeError):
+        gpa_adapt.data.Sequence  # noqa: B018
+    with pytest.raises(ConfigError, match=r"data\.size"):
+        load_recipe("tiny", ["data.size=4"])
+    with pytest.raises(TypeError, match="size"):
+        windows(open_sequence(SPEC), size=3)
     with warnings.catch_warnings():
         warnings.simplefilter("error")
         assert next(iter(windows(open_sequence(SPEC), window=3)))["images"].shape[0] == 3

@@ -62,8 +62,7 @@ def internal_targets(node: ast.ImportFrom | ast.Import) -> list[tuple[str, str |
 def test_no_private_names_across_packages():
     offenders = []
     for name, path in MODULES.items():
-        for node in module_level_imports(path) + [n for n in ast.walk(ast.parse(path.read_text()))
-                                                  if isinstance(n, ast.ImportFrom)]:  # fmt: skip
+        for node in all_imports(path):
             for target, imported in internal_targets(node):
                 private = imported and imported.startswith("_") and not imported.startswith("__")
                 if private and package_of(target) != package_of(name):
@@ -71,11 +70,16 @@ def test_no_private_names_across_packages():
     assert not offenders, offenders
 
 
-def test_no_import_cycles():
+def all_imports(path: Path) -> list[ast.ImportFrom | ast.Import]:
+    """Every import statement of a module, lazy ones inside functions included."""
+    return [n for n in ast.walk(ast.parse(path.read_text())) if isinstance(n, ast.Import | ast.ImportFrom)]
+
+
+def import_cycles(imports_of) -> list[list[str]]:
     graph = {}
     for name, path in MODULES.items():
-        targets = {t for node in module_level_imports(path) for t, _ in internal_targets(node)}
-        graph[name] = sorted(targets & set(MODULES))
+        targets = {t for node in imports_of(path) for t, _ in internal_targets(node)}
+        graph[name] = sorted((targets & set(MODULES)) - {name})
     state: dict[str, int] = {}
     stack: list[str] = []
     cycles: list[list[str]] = []
@@ -94,7 +98,16 @@ def test_no_import_cycles():
     for node in graph:
         if node not in state:
             visit(node)
-    assert not cycles, cycles
+    return cycles
+
+
+def test_no_import_cycles():
+    assert not import_cycles(module_level_imports)
+
+
+def test_no_import_cycles_through_lazy_imports():
+    """A function-level import only defers a cycle (adapt.export <-> adapt.module was one): none either."""
+    assert not import_cycles(all_imports)
 
 
 @pytest.mark.parametrize("name", sorted(MODULES))

@@ -224,7 +224,7 @@ def test_synth_writes_a_kitti_sequence_that_opens(tmp_path, capsys):
     sequence = open_sequence(f"kitti:{tmp_path / 'sequences' / '00'}")
     assert len(sequence) == 3 and tuple(sequence.frame(0).shape) == (3, 28, 56)  # --size is HxW
     assert sequence.gt_poses is not None
-    from gpa_adapt.cli import SYNTH_ROUTES
+    from gpa_adapt.commands.synth import SYNTH_ROUTES
     from gpa_adapt.synth import ROUTES
 
     assert SYNTH_ROUTES == ROUTES

@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 import torch
 
-from gpa_adapt.data.sequence import Sequence
+from gpa_adapt.data.sequence import FrameSequence
 from gpa_adapt.errors import ConfigError
 from gpa_adapt.synth import list_presets, read_kitti, render_sequence, write_kitti
 from gpa_adapt.synth.presets import resolve_knobs
@@ -56,7 +56,7 @@ def warp_errors(seq, target: int, source: int, region: str) -> tuple[float, floa
 def test_shapes_dtypes_ranges_and_sequence_protocol(clear40):
     seq = clear40
     N, H, W = 40, 128, 416
-    assert isinstance(seq, Sequence)
+    assert isinstance(seq, FrameSequence)
     assert len(seq) == N and seq.name == "synth-clear-seed0"
     assert seq.images.shape == (N, 3, H, W) and seq.images.dtype == torch.float32
     assert seq.depth.shape == (N, H, W) and seq.depth.dtype == torch.float32

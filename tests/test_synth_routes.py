@@ -20,8 +20,8 @@ from gpa_adapt.synth.presets import resolve_knobs
 from gpa_adapt.synth.raycast import RoadFrame, camera_rays
 from gpa_adapt.synth.render import build_scene
 from gpa_adapt.synth.routes import ROUTES, plan_route, speed_limit
+from gpa_adapt.synth.scene import Material
 from gpa_adapt.synth.terrain import intersect_terrain
-from gpa_adapt.synth.world import Material
 from test_synth import warp_errors
 
 TINY = (16, 52)

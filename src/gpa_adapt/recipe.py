@@ -15,7 +15,6 @@ from __future__ import annotations
 import dataclasses
 import difflib
 import inspect
-import warnings
 from collections.abc import Iterable, Sequence
 from importlib import resources
 from pathlib import Path
@@ -172,8 +171,7 @@ def _trainer_parameters() -> list[str]:
 
 def _normalise(plain: dict[str, Any]) -> None:
     """Spell-outs the schema cannot express: other ``Trainer`` arguments go under ``trainer.options``;
-    a single sequence spec becomes a list; ``data.size`` (deprecated) becomes ``data.window``, which
-    it overrides."""
+    a single sequence spec becomes a list."""
     trainer = plain.get("trainer")
     if isinstance(trainer, dict):
         fields = {f.name for f in dataclasses.fields(TrainerSection)}
@@ -193,13 +191,6 @@ def _normalise(plain: dict[str, Any]) -> None:
         for split in ("train", "val", "predict"):
             if isinstance(data.get(split), str | dict):
                 data[split] = [data[split]]
-        if data.get("size") is not None:
-            warnings.warn(
-                "recipe key data.size is deprecated; use data.window (frames per window)",
-                DeprecationWarning,
-                stacklevel=4,
-            )
-            data["window"] = data.pop("size")
 
 
 def _check_components(recipe: Recipe) -> None:

@@ -129,15 +129,13 @@ class DataSection:
 
     ``train`` / ``val`` / ``predict``: sequence specs (``kitti:/data/07``, ``synth:snow?seed=7``, a
     mapping with ``path``); ``window``: frames per window S; ``resize``: ``[H, W]``, ``keep_aspect``
-    or None; ``seed``: window draws and augmentation (None: the recipe's ``seed``). ``size`` is the
-    deprecated name of ``window``.
+    or None; ``seed``: window draws and augmentation (None: the recipe's ``seed``).
     """
 
     train: Any = field(default_factory=list)
     val: Any = field(default_factory=list)
     predict: Any = field(default_factory=list)
     window: int = 10
-    size: int | None = None
     step: int = 1
     stride: int | None = None
     resize: Any = field(default_factory=lambda: [518, 518])

@@ -4,8 +4,9 @@ Data flow of training: ``data`` (windows) -> ``losses`` (pair sampling, GPA obje
 ``backbone`` (the VGGT network) -> ``adapt.heads`` (GPA reading of the heads) -> ``adapt.module``
 (``GPAModule``: forward, steps, hooks) with ``adapt.network`` (loading, re-initialisation),
 ``adapt.params`` (the one parameter matcher), ``adapt.optim`` (AdamW, schedule) and ``adapt.export``
-(safetensors with the recipe). ``adapt.run`` is what ``gpa-adapt fit`` / ``validate`` do, callable
-from Python; ``adapt.evaluate`` scores networks and baselines for all of them.
+(safetensors with the recipe); ``adapt.load`` reads a module back from a file. ``adapt.run`` is what
+``gpa-adapt fit`` / ``validate`` do, callable from Python; ``adapt.evaluate`` scores networks and
+baselines for all of them.
 
 Names are imported lazily so that the parameter matcher (used by the memory plan) costs no Lightning
 import.
@@ -25,7 +26,7 @@ _LAZY: dict[str, str] = {
     "evaluate_model": "gpa_adapt.adapt.evaluate",
     "export_network": "gpa_adapt.adapt.export",
     "fit": "gpa_adapt.adapt.run",
-    "load_module": "gpa_adapt.adapt.export",
+    "load_module": "gpa_adapt.adapt.load",
     "load_network": "gpa_adapt.adapt.network",
     "match_parameters": "gpa_adapt.adapt.params",
     "prepare_network": "gpa_adapt.adapt.network",

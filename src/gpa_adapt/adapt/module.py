@@ -18,6 +18,7 @@ import lightning as L
 import torch
 from torch import Tensor, nn
 
+from gpa_adapt.adapt.export import export_network, read_embedded_recipe
 from gpa_adapt.adapt.heads import BranchOutput, read_heads
 from gpa_adapt.adapt.network import camera_depth_view, load_network, prepare_network
 from gpa_adapt.adapt.optim import build_optimizer
@@ -105,8 +106,6 @@ class GPAModule(L.LightningModule):
     @classmethod
     def from_exported(cls, path: str | os.PathLike[str], recipe: Any = None) -> GPAModule:
         """A module around an exported (or any) checkpoint, read as-is; recipe from its metadata."""
-        from gpa_adapt.adapt.export import read_embedded_recipe
-
         if recipe is None:
             recipe = read_embedded_recipe(path)
         return cls(recipe, model=load_network(Path(path)))
@@ -258,8 +257,6 @@ class GPAModule(L.LightningModule):
 
     def export(self, path: str | os.PathLike[str], *, overwrite: bool = False) -> Path:
         """Write the adapted network as safetensors (see :func:`gpa_adapt.adapt.export.export_network`)."""
-        from gpa_adapt.adapt.export import export_network
-
         return export_network(self.model, self.recipe, path, overwrite=overwrite)
 
 

@@ -23,9 +23,9 @@ __all__ = [
 
 _LAZY = {
     "load_backbone": "gpa_adapt.backbone.loading",
-    "read_checkpoint_config": "gpa_adapt.backbone.loading",
-    "save_backbone": "gpa_adapt.backbone.loading",
-    "without_heads": "gpa_adapt.backbone.loading",
+    "read_checkpoint_config": "gpa_adapt.backbone.checkpoint_layout",
+    "save_backbone": "gpa_adapt.backbone.checkpoint_layout",
+    "without_heads": "gpa_adapt.backbone.module_source",
     "CheckpointError": "gpa_adapt.errors",
 }
 

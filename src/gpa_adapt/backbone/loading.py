@@ -24,20 +24,18 @@ Config: the ``config`` argument, else JSON stored in the safetensors metadata un
 ``"gpa_adapt.config"`` (``VGGTConfig.to_dict()``, written by :func:`save_backbone`), else inferred
 from the tensor shapes by :func:`~gpa_adapt.backbone.config_inference.infer_config`.
 
-Why this module is long: every source kind ends in the same steps (prefix detection, config from
-metadata or shapes, head selection, meta-device build, one-tensor-at-a-time fill, a report); the file
-formats themselves live in :mod:`~gpa_adapt.backbone.checkpoint_files`.
+Around it: the file formats in :mod:`~gpa_adapt.backbone.checkpoint_files`, the key layout, the
+metadata config and :func:`save_backbone` in :mod:`~gpa_adapt.backbone.checkpoint_layout`, module
+sources in :mod:`~gpa_adapt.backbone.module_source` and the :class:`LoadReport` in
+:mod:`~gpa_adapt.backbone.load_report`; this module re-exports their public names.
 """
 
 from __future__ import annotations
 
 import contextlib
-import copy
-import json
 import logging
 import os
 from collections.abc import Iterator, Mapping, Sequence
-from dataclasses import dataclass, field
 from typing import TYPE_CHECKING, Any
 
 import torch
@@ -51,8 +49,18 @@ from gpa_adapt.backbone.checkpoint_files import (
     resolve_checkpoint,
     write_safetensors,
 )
+from gpa_adapt.backbone.checkpoint_layout import (
+    CONFIG_METADATA_KEY,
+    config_from_metadata,
+    detect_prefix,
+    head_of_key,
+    read_checkpoint_config,
+    save_backbone,
+)
 from gpa_adapt.backbone.config import VGGTConfig
 from gpa_adapt.backbone.config_inference import apply_overrides, infer_config, infer_config_with_assumptions
+from gpa_adapt.backbone.load_report import LoadReport
+from gpa_adapt.backbone.module_source import without_heads, wrap_module
 from gpa_adapt.errors import CheckpointError, ConfigError
 
 if TYPE_CHECKING:
@@ -75,78 +83,7 @@ __all__ = [
 
 logger = logging.getLogger(__name__)
 
-CONFIG_METADATA_KEY = "gpa_adapt.config"
-"""Safetensors metadata key holding ``VGGTConfig.to_dict()`` as JSON."""
-
 HEADS: tuple[str, ...] = VGGTConfig.HEADS
-
-
-# --------------------------------------------------------------------------------------------
-# Report
-
-
-@dataclass(frozen=True)
-class LoadReport:
-    """What :func:`load_backbone` did with each checkpoint tensor.
-
-    ``skipped``: keys of heads that were switched off (deliberate, never an error);
-    ``missing`` / ``unexpected``: key differences tolerated with ``strict=False``;
-    ``ignored``: tensors outside the model prefix (e.g. optimizer state, reference vectors);
-    ``absent_heads``: requested heads that the config or module does not have;
-    ``assumed``: config fields that shapes cannot show, taken from a convention (dotted path -> value).
-    """
-
-    source: str
-    config_source: str
-    heads: tuple[str, ...]
-    prefix: str = ""
-    loaded: int = 0
-    skipped: tuple[str, ...] = ()
-    missing: tuple[str, ...] = ()
-    unexpected: tuple[str, ...] = ()
-    ignored: tuple[str, ...] = ()
-    absent_heads: tuple[str, ...] = ()
-    assumed: dict[str, Any] = field(default_factory=dict)
-
-    def summary(self) -> str:
-        """One line for logs."""
-        parts = [
-            f"loaded {self.loaded} tensors from {self.source} (heads: {', '.join(self.heads) or 'none'})"
-        ]
-        if self.prefix:
-            parts.append(f"prefix {self.prefix!r} stripped")
-        for name in ("skipped", "missing", "unexpected", "ignored"):
-            keys = getattr(self, name)
-            if keys:
-                parts.append(f"{len(keys)} {name}")
-        if self.absent_heads:
-            parts.append(f"absent heads: {', '.join(self.absent_heads)}")
-        return "; ".join(parts)
-
-
-# --------------------------------------------------------------------------------------------
-# Key layout
-
-
-def _detect_prefix(keys: Sequence[str], where: str) -> str:
-    """The text before ``aggregator.camera_token`` (``""``, ``"module."``, ``"model."``, ...)."""
-    anchor = "aggregator.camera_token"
-    prefixes = sorted(
-        k[: -len(anchor)] for k in keys if k.endswith(anchor) and (k == anchor or k[-len(anchor) - 1] == ".")
-    )
-    if not prefixes:
-        raise CheckpointError(
-            f"{where} is not a VGGT checkpoint: no key {anchor!r} under any prefix "
-            f"(first keys: {first_keys(sorted(keys))})"
-        )
-    if len(prefixes) > 1:
-        raise CheckpointError(f"{where} holds several models under prefixes {prefixes}; pass prefix=")
-    return prefixes[0]
-
-
-def _head_of(key: str) -> str | None:
-    head = key.split(".", 1)[0]
-    return head[: -len("_head")] if head.endswith("_head") and head[: -len("_head")] in HEADS else None
 
 
 # --------------------------------------------------------------------------------------------
@@ -185,18 +122,6 @@ def _build(config: VGGTConfig, *, on_meta: bool, where: str) -> nn.Module:
         return build_vggt(config)
     except (ConfigError, ValueError, TypeError) as err:
         raise CheckpointError(f"cannot build the network for {where}: {err}") from None
-
-
-def _config_from_metadata(metadata: Mapping[str, str], where: str) -> VGGTConfig | None:
-    text = metadata.get(CONFIG_METADATA_KEY)
-    if text is None:
-        return None
-    try:
-        return VGGTConfig.from_dict(json.loads(text))
-    except (json.JSONDecodeError, ConfigError, TypeError) as err:
-        raise CheckpointError(
-            f"{where}: metadata {CONFIG_METADATA_KEY!r} is not a valid config: {err}"
-        ) from None
 
 
 def _mismatch_message(where: str, heads: Sequence[str], missing, unexpected, mismatched) -> str:
@@ -287,7 +212,7 @@ def load_backbone(
     if unknown:
         raise ConfigError(f"unknown head(s) {sorted(unknown)}; expected a subset of {list(HEADS)}")
     if isinstance(source, nn.Module):
-        model, report = _wrap_module(source, heads, device, _as_dtype(dtype))
+        model, report = wrap_module(source, heads, device, _as_dtype(dtype))
         return (model, report) if return_report else model
     path = resolve_checkpoint(source, repo_id=repo_id, revision=revision)
     reader = open_tensor_file(path)
@@ -315,7 +240,7 @@ def _load_file(
     where = f"checkpoint {reader.path}"
     shapes = reader.shapes()
     if prefix is None:
-        prefix = _detect_prefix(list(shapes), where)
+        prefix = detect_prefix(list(shapes), where)
     names = {key[len(prefix) :]: key for key in shapes if key.startswith(prefix)}
     ignored = sorted(key for key in shapes if not key.startswith(prefix))
     model_shapes = {name: shapes[key] for name, key in names.items()}
@@ -323,7 +248,7 @@ def _load_file(
     assumed: dict[str, Any] = {}
     if config is not None:
         config_source = "argument"
-    elif (config := _config_from_metadata(reader.metadata, where)) is not None:
+    elif (config := config_from_metadata(reader.metadata, where)) is not None:
         config_source = "metadata"
     else:
         config, assumed = infer_config_with_assumptions(model_shapes, where=where)
@@ -339,10 +264,10 @@ def _load_file(
     if absent:
         logger.warning("%s: requested head(s) %s are not in the config; building without them", where, absent)
     config = config.with_heads(kept)
-    skipped = sorted(name for name in model_shapes if _head_of(name) not in (None, *kept))
+    skipped = sorted(name for name in model_shapes if head_of_key(name) not in (None, *kept))
     if skipped:
         logger.info("%s: skipping %d tensors of switched-off heads", where, len(skipped))
-    wanted = {name: shape for name, shape in model_shapes.items() if _head_of(name) in (None, *kept)}
+    wanted = {name: shape for name, shape in model_shapes.items() if head_of_key(name) in (None, *kept)}
 
     probe = _build(config, on_meta=True, where=where)
     expected = {name: tuple(t.shape) for name, t in probe.state_dict().items()}
@@ -390,101 +315,3 @@ def _finish_buffers(model: nn.Module, device: torch.device, dtype: torch.dtype |
     if left:
         raise CheckpointError(f"internal error: tensors not filled from the checkpoint: {first_keys(left)}")
     model.to(device=device, dtype=dtype)
-
-
-def _wrap_module(
-    module: nn.Module, heads: tuple[str, ...], device: str | torch.device, dtype: torch.dtype | None
-) -> tuple[nn.Module, LoadReport]:
-    where = f"module {type(module).__name__}"
-    if not isinstance(getattr(module, "aggregator", None), nn.Module):
-        raise CheckpointError(f"{where} is not a VGGT: it has no 'aggregator' submodule")
-    present = tuple(h for h in HEADS if isinstance(getattr(module, f"{h}_head", None), nn.Module))
-    meta = [n for n, t in (*module.named_parameters(), *module.named_buffers()) if t.device.type == "meta"]
-    if meta:
-        raise CheckpointError(
-            f"{where} has tensors on the meta device (weights never loaded): {first_keys(meta)}"
-        )
-    kept = tuple(h for h in heads if h in present)
-    absent = tuple(h for h in heads if h not in present)
-    if absent:
-        logger.warning("%s lacks requested head(s) %s", where, absent)
-    extra = [h for h in present if h not in kept]
-    first = next(iter(module.parameters()), None)
-    if first is not None and (
-        torch.device(device).type != first.device.type or (dtype is not None and dtype != first.dtype)
-    ):
-        logger.info(
-            "%s stays on %s/%s (module sources are never moved or cast)", where, first.device, first.dtype
-        )
-    model = module
-    if extra:
-        model = without_heads(module, extra)
-        logger.info("%s: returning a view without head(s) %s; the module itself is unchanged", where, extra)
-    report = LoadReport(source=where, config_source="module", heads=kept, absent_heads=absent)
-    return model, report
-
-
-def without_heads(module: nn.Module, drop: Sequence[str]) -> nn.Module:
-    """A new top-level module sharing all children with ``module``, with ``drop`` heads set to None.
-
-    ``module`` itself is not changed (its attribute dictionaries are copied, not edited), so callers
-    can drop heads from a network that someone else owns.
-    """
-    view = copy.copy(module)
-    for attr in ("_parameters", "_buffers", "_modules"):
-        view.__dict__[attr] = dict(module.__dict__[attr])
-    for head in drop:
-        view._modules[f"{head}_head"] = None
-    config = getattr(module, "config", None)
-    if isinstance(config, VGGTConfig):
-        view.__dict__["config"] = config.with_heads([h for h in config.heads if h not in drop])
-    return view
-
-
-def read_checkpoint_config(
-    source: str | os.PathLike[str], *, repo_id: str | None = None, revision: str = "main"
-) -> VGGTConfig:
-    """The network config of a checkpoint without reading its weights (header and metadata only).
-
-    From the safetensors metadata when :func:`save_backbone` wrote it, else inferred from the tensor
-    shapes (as :func:`load_backbone` does). Raises :class:`CheckpointError` for unreadable files.
-    """
-    reader = open_tensor_file(resolve_checkpoint(source, repo_id=repo_id, revision=revision))
-    try:
-        where = f"checkpoint {reader.path}"
-        config = _config_from_metadata(getattr(reader, "metadata", {}) or {}, where)
-        if config is None:
-            shapes = reader.shapes()
-            prefix = _detect_prefix(list(shapes), where)
-            config = infer_config({k[len(prefix) :]: v for k, v in shapes.items() if k.startswith(prefix)})
-    finally:
-        reader.close()
-    return config
-
-
-def save_backbone(
-    model: nn.Module,
-    path: str | os.PathLike[str],
-    config: VGGTConfig | None = None,
-    *,
-    metadata: Mapping[str, str] | None = None,
-    dtype: torch.dtype | None = None,
-) -> int:
-    """Save ``model``'s state dict as safetensors with its config in the metadata; returns bytes written.
-
-    ``config`` defaults to ``model.config``; :func:`load_backbone` then needs no config or inference.
-    ``metadata`` adds string entries (e.g. the recipe of an adapted network); ``dtype`` stores floating
-    tensors in that dtype (e.g. ``torch.float16`` to halve a packaged file). The file is written
-    atomically: an existing file is replaced only by a complete one.
-    """
-    config = config if config is not None else getattr(model, "config", None)
-    header = {"format": "pt", **dict(metadata or {})}
-    if isinstance(config, VGGTConfig):
-        header[CONFIG_METADATA_KEY] = json.dumps(config.to_dict())
-    state = model.state_dict()
-
-    def stored(tensor: Tensor) -> Tensor:
-        return tensor.to(dtype) if dtype is not None and tensor.is_floating_point() else tensor
-
-    specs = {name: (tuple(t.shape), stored(t).dtype) for name, t in state.items()}
-    return write_safetensors(path, specs, lambda name: stored(state[name]), header)

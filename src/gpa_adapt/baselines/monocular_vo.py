@@ -34,7 +34,7 @@ from gpa_adapt.baselines.two_view import StepFit, essential_inliers, fit_step
 from gpa_adapt.errors import DataError
 
 if TYPE_CHECKING:
-    from gpa_adapt.data.sequence import Sequence
+    from gpa_adapt.data.sequence import FrameSequence
 
 __all__ = ["STEP_STATUSES", "VOResult", "opencv_vo"]
 
@@ -101,7 +101,7 @@ class VOResult:
         }
 
 
-def _check_sequence(sequence: Sequence) -> tuple[np.ndarray, torch.Tensor]:
+def _check_sequence(sequence: FrameSequence) -> tuple[np.ndarray, torch.Tensor]:
     """Intrinsics ``(3, 3)`` float64 and the first frame ``(3, H, W)``, or a DataError."""
     name = getattr(sequence, "name", type(sequence).__name__)
     if len(sequence) < 2:
@@ -138,11 +138,12 @@ def _prefer_previous(
     return bool(support >= params.prior_share * own)
 
 
-def opencv_vo(sequence: Sequence, params: VOParams | None = None, **overrides: Any) -> VOResult:
+def opencv_vo(sequence: FrameSequence, params: VOParams | None = None, **overrides: Any) -> VOResult:
     """Run the classical monocular VO over ``sequence`` (see the module docstring).
 
     Args:
-        sequence: a :class:`gpa_adapt.data.Sequence` (``len``, ``frame(i)`` ``(3, H, W)`` in [0, 1], ``K``).
+        sequence: a :class:`gpa_adapt.data.FrameSequence` (``len``, ``frame(i)`` ``(3, H, W)`` in [0, 1],
+            ``K``).
         params: settings; default :meth:`VOParams.for_size` of the frames.
         **overrides: replace single fields of the settings (unknown names raise ConfigError).
 

@@ -15,7 +15,7 @@ from gpa_adapt.baselines.trivial import constant_velocity
 from gpa_adapt.errors import ConfigError, DataError
 
 if TYPE_CHECKING:
-    from gpa_adapt.data.sequence import Sequence
+    from gpa_adapt.data.sequence import FrameSequence
 
 __all__ = [
     "BASELINES",
@@ -38,22 +38,22 @@ class BaselineRun:
     info: dict[str, Any] = field(default_factory=dict)
 
 
-def _constant_velocity(sequence: Sequence) -> BaselineRun:
+def _constant_velocity(sequence: FrameSequence) -> BaselineRun:
     start = time.perf_counter()
     poses = constant_velocity(len(sequence))
     return BaselineRun("constant_velocity", poses, time.perf_counter() - start)
 
 
-def _opencv_vo(sequence: Sequence) -> BaselineRun:
+def _opencv_vo(sequence: FrameSequence) -> BaselineRun:
     result = opencv_vo(sequence)
     return BaselineRun("opencv_vo", result.poses, result.seconds, result.info())
 
 
-BASELINES: dict[str, Callable[[Sequence], BaselineRun]] = {
+BASELINES: dict[str, Callable[[FrameSequence], BaselineRun]] = {
     "constant_velocity": _constant_velocity,
     "opencv_vo": _opencv_vo,
 }
-"""Name -> function of a :class:`gpa_adapt.data.Sequence` returning a :class:`BaselineRun`."""
+"""Name -> function of a :class:`gpa_adapt.data.FrameSequence` returning a :class:`BaselineRun`."""
 
 
 def list_baselines() -> list[str]:
@@ -61,7 +61,7 @@ def list_baselines() -> list[str]:
     return list(BASELINES)
 
 
-def run_baseline(name: str, sequence: Sequence) -> BaselineRun:
+def run_baseline(name: str, sequence: FrameSequence) -> BaselineRun:
     """Run baseline ``name`` on ``sequence`` (at least 2 frames); unknown names raise ConfigError."""
     if name not in BASELINES:
         raise ConfigError(f"unknown baseline {name!r}; expected one of {list_baselines()}")
@@ -73,7 +73,7 @@ def run_baseline(name: str, sequence: Sequence) -> BaselineRun:
     return BASELINES[name](sequence)
 
 
-def baseline_trajectory(name: str, sequence: Sequence) -> np.ndarray:
+def baseline_trajectory(name: str, sequence: FrameSequence) -> np.ndarray:
     """Camera-to-world poses ``(N, 4, 4)`` float64 of baseline ``name`` on ``sequence``."""
     return run_baseline(name, sequence).poses
 

@@ -21,7 +21,6 @@ from gpa_adapt.data.imagefiles import ImageFileSequence
 from gpa_adapt.data.sequence import (
     ArrayFrameSequence,
     FrameSequence,
-    Sequence,
     SequenceSpec,
     detect_layout,
     list_layouts,
@@ -52,7 +51,6 @@ __all__ = [
     "GeometryPlan",
     "ImageFileSequence",
     "LensDistortion",
-    "Sequence",
     "SequenceSpec",
     "UndistortedSequence",
     "VideoSequence",

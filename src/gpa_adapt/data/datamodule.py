@@ -18,7 +18,6 @@ when every sample has GT), ``frame_ids`` ``(B, S)``, ``timestamps`` ``(B, S)`` f
 
 from __future__ import annotations
 
-import warnings
 from collections.abc import Iterator, Mapping
 from collections.abc import Sequence as SequenceABC
 from os import PathLike
@@ -148,7 +147,7 @@ class VideoWindowDataModule(L.LightningDataModule):
 
     Args:
         train, val, predict: lists of sequence specs per split.
-        window: frames per window S (the paper uses 10; ``size`` is its deprecated name).
+        window: frames per window S (the paper uses 10).
         step: gap between frames of a window.
         stride: gap between ordered window starts for val/predict (default half the window span).
         resize: ``(H, W)``, ``"keep_aspect"`` or None; the paper resizes to ``(518, 518)``.
@@ -181,14 +180,8 @@ class VideoWindowDataModule(L.LightningDataModule):
         num_workers: int = 0,
         pin_memory: bool | None = None,
         open_options: Mapping[str, Any] | None = None,
-        size: int | None = None,
     ) -> None:
         super().__init__()
-        if size is not None:
-            warnings.warn(
-                "VideoWindowDataModule(size=...) is deprecated; use window=", DeprecationWarning, stacklevel=2
-            )
-            window = size
         if batch_size < 1:
             raise ConfigError(f"batch_size must be positive, got {batch_size}")
         if num_workers < 0:

@@ -27,7 +27,6 @@ __all__ = [
     "ArrayFrameSequence",
     "FrameSequence",
     "Layout",
-    "Sequence",
     "SequenceSpec",
     "detect_layout",
     "list_layouts",
@@ -67,9 +66,6 @@ class ArrayFrameSequence(FrameSequence, Protocol):
 
     def frame_array(self, index: int) -> np.ndarray: ...
 
-
-Sequence = FrameSequence
-"""Deprecated alias of :class:`FrameSequence` (it shadowed ``collections.abc.Sequence``)."""
 
 SequenceSpec = str | os.PathLike | FrameSequence | Mapping[str, Any]
 """What :func:`open_sequence` and the data module accept: a path or ``layout:path?k=v`` string, a

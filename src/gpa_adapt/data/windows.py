@@ -13,7 +13,6 @@ start + (S - 1) k`` and is returned as a mapping:
 
 from __future__ import annotations
 
-import warnings
 from collections.abc import Iterator
 from typing import Any
 
@@ -185,12 +184,11 @@ def windows(
     cover_end: bool = True,
     width: int = 518,
     multiple: int = 14,
-    size: int | None = None,
 ) -> Iterator[dict[str, Any]]:
     """Ordered overlapping windows of ``sequence`` (an object or anything :func:`open_sequence` takes).
 
     Args:
-        window: frames per window S (``size`` is its deprecated name).
+        window: frames per window S.
         stride: frames between window starts (default half the window span).
         step: gap between the frames inside a window.
         resize, mode, width, multiple: output geometry (``resize=(H, W)`` or ``"keep_aspect"``; ``mode``
@@ -201,9 +199,6 @@ def windows(
         An iterator of window mappings (see the module docstring); the arguments and the sequence
         length are checked when it is created, not on the first iteration.
     """
-    if size is not None:
-        warnings.warn("windows(size=...) is deprecated; use window=", DeprecationWarning, stacklevel=2)
-        window = size
     sequence = open_sequence(sequence)
     check_window_fits(sequence, window, step)
     reader = WindowReader(window, step, resize, mode, width=width, multiple=multiple)

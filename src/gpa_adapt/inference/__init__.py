@@ -1,7 +1,6 @@
 """Windowed inference: windows -> one camera-to-world trajectory (streaming chaining or a Sim(3) pose
 graph with overlap fusion and loop closure), depth and point cloud."""
 
-from gpa_adapt.geometry.camera import backproject  # deprecated re-export (use gpa_adapt.geometry)
 from gpa_adapt.inference.adapters import (
     WindowPredictor,
     as_window_predictor,
@@ -54,7 +53,6 @@ __all__ = [
     "WindowPrediction",
     "WindowPredictor",
     "as_window_predictor",
-    "backproject",
     "capture_descriptors",
     "chain_windows",
     "colorize_depth",

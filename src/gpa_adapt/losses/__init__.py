@@ -58,8 +58,9 @@ from gpa_adapt.losses import (  # noqa: F401 - importing registers the built-in 
     pose,
     smoothness,
 )
-from gpa_adapt.losses.composite import GPALoss, LossOutput, default_loss_config
+from gpa_adapt.losses.composite import GPALoss, LossOutput
 from gpa_adapt.losses.context import Aggregated, LossBatch, LossContext, as_loss_batch
+from gpa_adapt.losses.loss_config import default_loss_config
 from gpa_adapt.losses.photometric import photometric_error, ssim_dissimilarity
 from gpa_adapt.losses.pose import reverse_window_poses, se3_distance
 from gpa_adapt.losses.registry import (

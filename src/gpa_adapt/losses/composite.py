@@ -14,14 +14,13 @@ over the valid sources (min), the valid set V is "some source valid" AND every m
 ``lambda_rev`` for reverse targets), and the total adds ``λ_c · mean_V(-log C_t)`` and every scalar
 term ``λ_k · value_k`` (smoothness, pose auxiliaries, custom terms).
 
-Why this module is long: ``GPALoss`` is one pipeline (config forms, the chunked per-pair stage, the
-reconstruction with decay, selection, masks and confidence, the scalar terms), and its stages hand a
-dozen tensors to each other; split across files they would only add indirection.
+The config forms (defaults, the list and mapping forms of ``terms``, merging over the defaults) live
+in :mod:`gpa_adapt.losses.loss_config`; this module is the pipeline (the chunked per-pair stage, the
+reconstruction with decay, selection, masks and confidence, the scalar terms).
 """
 
 from __future__ import annotations
 
-import copy
 import dataclasses
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
@@ -34,47 +33,19 @@ from gpa_adapt.errors import ConfigError
 from gpa_adapt.geometry.se3 import relative_pose
 from gpa_adapt.geometry.warp import ConcatenatedWarp, WarpResult, inverse_warp_pairs
 from gpa_adapt.losses.context import LossBatch, LossContext, as_loss_batch
+from gpa_adapt.losses.loss_config import (
+    context_settings,
+    default_loss_config,
+    loss_arguments,
+    plain_config,
+    term_specs,
+    validate_sampling,
+)
 from gpa_adapt.losses.photometric import FrameStats
 from gpa_adapt.losses.registry import build_loss_term, get_loss_term
 from gpa_adapt.losses.sampling import PairSet, sample_pairs
 
-__all__ = ["GPALoss", "LossOutput", "default_loss_config"]
-
-_TOP_LEVEL_KEYS = ("terms", "sampling", "aggregation", "min_depth", "pair_chunk")
-_SAMPLING_KEYS = ("mode", "num_anchors", "lambda_rev", "max_sources", "anchors")
-
-
-def default_loss_config() -> dict[str, Any]:
-    """The paper's full objective in mapping form (what ``GPALoss()`` builds).
-
-    Values the paper does not state are Monodepth2 / SC-Depth defaults or documented choices:
-    ``geo`` 0.1 and the detached ``1 - geo`` (sc_depth_pl), ``smooth`` 1e-3 (Monodepth2), decay
-    ``alpha`` 0.1, ``conf`` 0.05, ``lambda_rev`` 1 (every target pixel counts the same, which is the
-    paper's single average over V), 3 anchors (the S=10 setting), and weak pose auxiliaries
-    (``cycle`` 0.1, ``pose_smooth`` 0.01, ``intrinsics`` 0.01) since the paper only calls them weak.
-    """
-    return {
-        "terms": {
-            "photo": {
-                "weight": 1.0,
-                "ssim_weight": 0.85,
-                "geometric_weighting": True,
-                "detach_geometric_weight": True,
-            },
-            "geo": {"weight": 0.1},
-            "decay": {"enabled": True, "alpha": 0.1},
-            "automask": {"enabled": True, "noise": 1e-5},
-            "conf": {"weight": 0.05, "activation": "identity"},
-            "smooth": {"weight": 1e-3},
-            "cycle": {"weight": 0.1, "translation_weight": 1.0},
-            "pose_smooth": {"weight": 0.01, "translation_weight": 1.0},
-            "intrinsics": {"weight": 0.01},
-        },
-        "sampling": {"mode": "bidirectional", "num_anchors": 3, "lambda_rev": 1.0, "max_sources": None},
-        "aggregation": {"name": "min_select", "mode": "min", "tau": 0.02},
-        "min_depth": 1e-3,
-        "pair_chunk": None,
-    }
+__all__ = ["GPALoss", "LossOutput"]
 
 
 @dataclass
@@ -95,83 +66,6 @@ class LossOutput:
     total: Tensor
     parts: dict[str, Tensor] = field(default_factory=dict)
     maps: dict[str, Tensor] = field(default_factory=dict)
-
-
-def _plain(cfg: Any) -> Any:
-    """Turn omegaconf containers into plain dicts / lists (other inputs pass through)."""
-    try:
-        from omegaconf import DictConfig, ListConfig, OmegaConf
-    except ImportError:  # pragma: no cover - omegaconf is a dependency
-        return cfg
-    if isinstance(cfg, DictConfig | ListConfig):
-        return OmegaConf.to_container(cfg, resolve=True)
-    return cfg
-
-
-def _term_specs(terms: Any) -> list[dict[str, Any]]:
-    """Normalise the list or mapping form of ``terms`` into a list of ``{name, ...}`` dicts."""
-    terms = _plain(terms)
-    if isinstance(terms, Mapping):
-        specs = []
-        for name, options in terms.items():
-            options = _plain(options)
-            if options is None:
-                options = {}
-            if not isinstance(options, Mapping):
-                raise ConfigError(f"loss.terms.{name} must be a mapping of options, got {options!r}")
-            specs.append({"name": str(name), **options})
-        return specs
-    if isinstance(terms, Sequence) and not isinstance(terms, str):
-        specs = []
-        for i, spec in enumerate(terms):
-            spec = _plain(spec)
-            if not isinstance(spec, Mapping) or "name" not in spec:
-                raise ConfigError(f"loss.terms[{i}] must be a mapping with a 'name' key, got {spec!r}")
-            specs.append(dict(spec))
-        return specs
-    raise ConfigError(
-        f"loss.terms must be a list of {{name, weight, ...}} or a mapping, got {type(terms).__name__}"
-    )
-
-
-def _merge(base: dict[str, Any], update: Mapping[str, Any]) -> dict[str, Any]:
-    out = copy.deepcopy(base)
-    for key, value in update.items():
-        value = _plain(value)
-        if isinstance(value, Mapping) and isinstance(out.get(key), Mapping):
-            out[key] = _merge(out[key], value)
-        else:
-            out[key] = copy.deepcopy(value)
-    return out
-
-
-def _context_settings(terms: Mapping[str, nn.Module]) -> dict[str, Any]:
-    """Settings of the shared :class:`LossContext` declared by the terms (their ``context`` mappings).
-
-    A term that defines a shared quantity (the ``photo`` term defines the photometric error that the
-    auto-mask also reads) says so through ``context``; two terms that disagree are an error.
-    """
-    settings: dict[str, Any] = {}
-    owner: dict[str, str] = {}
-    for name, term in terms.items():
-        for key, value in dict(getattr(term, "context", None) or {}).items():
-            if key in settings and settings[key] != value:
-                raise ConfigError(
-                    f"loss terms {owner[key]!r} and {name!r} set the shared {key!r} to {settings[key]!r}"
-                    f" and {value!r}; give them the same value"
-                )
-            settings[key], owner[key] = value, name
-    return settings
-
-
-def _validate_sampling(sampling: Mapping[str, Any]) -> None:
-    """Fail at construction, not at the first batch, on bad sampling values."""
-    unknown = sorted(set(sampling) - set(_SAMPLING_KEYS))
-    if unknown:
-        raise ConfigError(f"loss.sampling: unknown keys {unknown}; allowed {list(_SAMPLING_KEYS)}")
-    anchors = sampling.get("anchors") or []
-    frames = max([2, int(sampling.get("num_anchors") or 1), *(int(a) + 1 for a in anchors)])
-    sample_pairs(frames, **sampling)
 
 
 class GPALoss(nn.Module):
@@ -206,10 +100,10 @@ class GPALoss(nn.Module):
     ) -> None:
         super().__init__()
         defaults = default_loss_config()
-        specs = _term_specs(defaults["terms"] if terms is None else terms)
-        sampling = dict(defaults["sampling"] if sampling is None else _plain(sampling))
-        aggregation = dict(defaults["aggregation"] if aggregation is None else _plain(aggregation))
-        _validate_sampling(sampling)
+        specs = term_specs(defaults["terms"] if terms is None else terms)
+        sampling = dict(defaults["sampling"] if sampling is None else plain_config(sampling))
+        aggregation = dict(defaults["aggregation"] if aggregation is None else plain_config(aggregation))
+        validate_sampling(sampling)
         self.sampling = sampling
         self.min_depth = float(min_depth)
         if pair_chunk is not None and (
@@ -249,7 +143,7 @@ class GPALoss(nn.Module):
             self.terms[name] = term
             self.weights[name] = weight
             self.kinds[name] = term.kind
-        self.context_settings = _context_settings(self.terms)
+        self.context_settings = context_settings(self.terms)
         self.ssim_weight = float(self.context_settings.get("ssim_weight", 0.85))
         self._pair_cache: dict[tuple[int, str], PairSet] = {}
 
@@ -272,30 +166,7 @@ class GPALoss(nn.Module):
         ``{"aggregation": {"mode": "mean"}}`` is the full objective with mean aggregation), except
         that a ``terms`` *list* inside it replaces the default terms. omegaconf containers work.
         """
-        cfg = _plain(cfg)
-        if cfg is None:
-            return cls()
-        if isinstance(cfg, Sequence) and not isinstance(cfg, str):
-            return cls(terms=cfg)
-        if not isinstance(cfg, Mapping):
-            raise ConfigError(f"loss config must be a mapping or a list of terms, got {type(cfg).__name__}")
-        unknown = sorted(set(cfg) - set(_TOP_LEVEL_KEYS))
-        if unknown:
-            raise ConfigError(f"loss: unknown keys {unknown}; allowed {list(_TOP_LEVEL_KEYS)}")
-        defaults = default_loss_config()
-        terms = _plain(cfg.get("terms"))
-        if terms is None:
-            terms = defaults["terms"]
-        elif isinstance(terms, Mapping):
-            terms = _merge(defaults["terms"], terms)
-        merged = _merge(defaults, {k: v for k, v in cfg.items() if k != "terms"})
-        return cls(
-            terms=terms,
-            sampling=merged["sampling"],
-            aggregation=merged["aggregation"],
-            min_depth=merged["min_depth"],
-            pair_chunk=merged["pair_chunk"],
-        )
+        return cls(**loss_arguments(cfg))
 
     def pairs(self, num_frames: int, device: torch.device | str = "cpu") -> PairSet:
         """The (cached) :class:`~gpa_adapt.losses.sampling.PairSet` for windows of ``num_frames``."""

@@ -5,7 +5,7 @@ metrics) -> ``trajectory`` (``Metric`` classes, DDP-safe states); ``evaluate`` r
 Depth: ``depth`` (functional, the Monodepth2 protocol) -> ``depth_metric`` (:class:`DepthErrors`).
 """
 
-from gpa_adapt.metrics.align import ALIGN_MODES, Similarity, align_trajectory, reanchor, umeyama
+from gpa_adapt.metrics.align import ALIGN_MODES, Similarity, align_trajectory, umeyama
 from gpa_adapt.metrics.depth import (
     DEPTH_CROPS,
     DEPTH_METRICS,
@@ -55,7 +55,6 @@ __all__ = [
     "path_length",
     "position_errors",
     "prepare_pair",
-    "reanchor",
     "relative_pose_errors",
     "rpe_pairs",
     "umeyama",

@@ -10,17 +10,12 @@ from __future__ import annotations
 import torch
 from torch import Tensor
 
-from gpa_adapt.geometry.se3 import relative_to_first
 from gpa_adapt.geometry.sim3 import UMEYAMA_MODES, Similarity, umeyama
 
-__all__ = ["ALIGN_MODES", "Similarity", "align_trajectory", "reanchor", "umeyama"]
+__all__ = ["ALIGN_MODES", "Similarity", "align_trajectory", "umeyama"]
 
 ALIGN_MODES = UMEYAMA_MODES
 """Alignment modes of the trajectory metrics: ``sim3`` (monocular), ``se3``, ``scale``, ``none``."""
-
-
-reanchor = relative_to_first
-"""Deprecated alias of :func:`gpa_adapt.geometry.relative_to_first` (removed in 0.3)."""
 
 
 def align_trajectory(est: Tensor, gt: Tensor, mode: str = "sim3") -> tuple[Tensor, Similarity]:

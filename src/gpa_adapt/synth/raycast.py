@@ -19,8 +19,8 @@ import numpy as np
 import torch
 from torch import Tensor
 
+from gpa_adapt.synth.scene import Boxes, RoadLayout
 from gpa_adapt.synth.trajectory import PATH_STEP, RoadPath
-from gpa_adapt.synth.world import Boxes, RoadLayout
 
 __all__ = [
     "BoxHits",

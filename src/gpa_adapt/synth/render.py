@@ -29,11 +29,12 @@ from gpa_adapt.synth.raycast import (
     intersect_road,
 )
 from gpa_adapt.synth.routes import check_route, plan_route
+from gpa_adapt.synth.scene import Boxes, Material, World
 from gpa_adapt.synth.sequence import SynthSequence
 from gpa_adapt.synth.shading import Surface, shade_surfaces, sky_colour
 from gpa_adapt.synth.snow import Flakes, make_flakes, splat_flakes
 from gpa_adapt.synth.terrain import intersect_terrain
-from gpa_adapt.synth.world import Boxes, Material, World, build_world, repeat_textures
+from gpa_adapt.synth.world import build_world, repeat_textures
 
 __all__ = ["KITTI_K", "KITTI_SIZE", "build_scene", "intrinsics_for", "render_frame", "render_sequence"]
 

@@ -1,4 +1,4 @@
-"""The rendered sequence object; it satisfies :class:`gpa_adapt.data.sequence.Sequence`."""
+"""The rendered sequence object; it satisfies :class:`gpa_adapt.data.FrameSequence`."""
 
 from __future__ import annotations
 

@@ -1,4 +1,4 @@
-"""Surface colours: one procedural pattern per :class:`~gpa_adapt.synth.world.Material`, plus the sky.
+"""Surface colours: one procedural pattern per :class:`~gpa_adapt.synth.scene.Material`, plus the sky.
 
 Patterns read surface coordinates in metres (``u``, ``v``), world ``x``/``z`` on the ground, road
 coordinates (``s``, ``lateral``), the pixel footprint and per-object colours and seeds. Lighting is a
@@ -14,7 +14,7 @@ import torch
 from torch import Tensor
 
 from gpa_adapt.synth.noise import fbm, grid_lines, hash_unit, stripe_coverage, value_noise
-from gpa_adapt.synth.world import Material, RoadLayout
+from gpa_adapt.synth.scene import Material, RoadLayout
 
 __all__ = ["SUN_DIRECTION", "Surface", "shade_surfaces", "sky_colour"]
 

@@ -19,7 +19,7 @@ import torch
 from torch import Tensor
 
 from gpa_adapt.synth.raycast import RoadFrame, RoadHits, _kerb_face
-from gpa_adapt.synth.world import RoadLayout
+from gpa_adapt.synth.scene import RoadLayout
 
 __all__ = ["intersect_terrain"]
 
