@@ -10,8 +10,8 @@ import pytest
 import torch
 
 from gpa_adapt.data import (
+    FrameSequence,
     ImageFileSequence,
-    Sequence,
     detect_layout,
     list_layouts,
     open_sequence,
@@ -44,7 +44,7 @@ SHARED_DATA = Path(__file__).resolve().parents[1].parent / "shared" / "data"
 def test_folder_reads_frames_in_natural_order_with_side_files(tmp_path):
     frames = write_folder(tmp_path, count=12)
     seq = open_sequence(tmp_path)
-    assert isinstance(seq, Sequence) and detect_layout(tmp_path) == "folder"
+    assert isinstance(seq, FrameSequence) and detect_layout(tmp_path) == "folder"
     assert len(seq) == 12 and seq.name == tmp_path.name
     assert [p.name for p in seq.files[:3]] == ["frame0.png", "frame1.png", "frame2.png"]
     assert seq.files[10].name == "frame10.png"

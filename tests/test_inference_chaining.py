@@ -8,11 +8,11 @@ import pytest
 import torch
 
 from gpa_adapt.errors import ConfigError, DataError
+from gpa_adapt.geometry.camera import backproject
 from gpa_adapt.geometry.se3 import make_se3, se3_inverse, so3_exp
 from gpa_adapt.inference import (
     TrajectoryChainer,
     WindowPrediction,
-    backproject,
     chain_windows,
     predict_trajectory,
 )
