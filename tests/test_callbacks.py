@@ -80,6 +80,13 @@ def test_topdown_plot_draws_both_curves(tmp_path):
     green = (img[..., 1] > 150) & (img[..., 0] < 100) & (img[..., 2] < 100)
     red = (img[..., 2] > 180) & (img[..., 1] < 80) & (img[..., 0] < 80)
     assert green.sum() > 100 and red.sum() > 30
+    # the chained estimate is one red line from its first to its last pose, window starts crossed on it
+    plot = np.s_[90:255]  # below the legend, above the scale bar
+    black = (img[plot] < 60).all(axis=2)
+    line = cv2.dilate((red[plot] | black).astype(np.uint8), np.ones((3, 3), np.uint8))
+    assert cv2.connectedComponents(line)[0] - 1 == 1 and black.sum() > 60
+    rows = np.nonzero(red[40:].any(axis=1))[0]
+    assert rows.max() - rows.min() > 180  # red all the way, not only the first window
     plot_trajectories_topdown(None, est[:, :3, 3], tmp_path / "est_only.png")
     with pytest.raises(DataError, match="est must be poses"):
         plot_trajectories_topdown(gt, torch.zeros(5, 2), tmp_path / "bad.png")

@@ -223,6 +223,20 @@ def _check_values(recipe: Recipe) -> None:
             f"recipe keys optim.fresh_warmup_steps={recipe.optim.fresh_warmup_steps} and "
             f"optim.fresh_lr_scale={recipe.optim.fresh_lr_scale}: expected steps >= 0 and a scale > 0"
         )
+    from gpa_adapt.metrics.depth import DEPTH_CROPS, DEPTH_SCALINGS
+
+    if recipe.eval.depth_scaling not in DEPTH_SCALINGS:
+        raise ConfigError(
+            f"recipe key eval.depth_scaling={recipe.eval.depth_scaling!r} is not one of"
+            f" {list(DEPTH_SCALINGS)}"
+        )
+    if recipe.eval.depth_crop is not None and recipe.eval.depth_crop not in DEPTH_CROPS:
+        raise ConfigError(
+            f"recipe key eval.depth_crop={recipe.eval.depth_crop!r}: expected null or one of"
+            f" {sorted(DEPTH_CROPS)}"
+        )
+    if not recipe.eval.depth_max > 1e-3:
+        raise ConfigError(f"recipe key eval.depth_max={recipe.eval.depth_max}: expected metres above 0.001")
     if not 0 < recipe.heads.min_depth < recipe.heads.max_depth:
         raise ConfigError(
             f"recipe keys heads.min_depth={recipe.heads.min_depth} and "

@@ -198,6 +198,9 @@ class EvalSection:
     """Target sequences with ground truth, evaluated before and after adaptation (``fit``).
 
     ``baselines``: trajectories scored next to the network's (``constant_velocity``, ``opencv_vo``).
+    Sequences with ground-truth depth are also scored for depth
+    (:func:`gpa_adapt.metrics.depth_errors`): ``depth_scaling`` (``median`` per frame, ``sequence``,
+    ``none``), ``depth_crop`` (None, ``garg``, ``eigen``), ``depth_max`` (metres; ``depth_min`` 1e-3).
     """
 
     sequences: list[str] = field(default_factory=list)
@@ -208,6 +211,9 @@ class EvalSection:
     before: bool = True
     plot: bool = True
     baselines: list[str] = field(default_factory=lambda: ["constant_velocity", "opencv_vo"])
+    depth_scaling: str = "median"
+    depth_crop: str | None = None
+    depth_max: float = 80.0
 
 
 @dataclass

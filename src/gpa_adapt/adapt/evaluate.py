@@ -6,7 +6,8 @@ constant-velocity straight line, a classical OpenCV VO) go through :func:`score_
 the same scoring. Every metric comes from :class:`~gpa_adapt.metrics.AbsoluteTrajectoryError` and
 :class:`~gpa_adapt.metrics.RelativePoseError` (Sim(3)-aligned per sequence by default): per sequence,
 and pooled over all frames of all sequences for the summary (the classes' ``cat`` states, so a
-multi-process run reduces to the same numbers).
+multi-process run reduces to the same numbers). Sequences with ground-truth depth are scored for depth
+as well (:mod:`gpa_adapt.adapt.depth_scores`): ``depth`` per sequence and pooled over all frames.
 """
 
 from __future__ import annotations
@@ -19,7 +20,8 @@ from typing import Any
 import torch
 from torch import Tensor
 
-from gpa_adapt.data import FrameSequence, open_sequence
+from gpa_adapt.adapt.depth_scores import STRIP_FRAMES, SequenceDepth, depth_metric, depth_summary
+from gpa_adapt.data import FrameSequence, depth_reader, open_sequence
 from gpa_adapt.errors import DataError
 from gpa_adapt.inference import TrajectoryPrediction, plot_trajectories_topdown, predict_trajectory
 from gpa_adapt.metrics import AbsoluteTrajectoryError, RelativePoseError, align_trajectory
@@ -75,7 +77,7 @@ class ScoredTrajectory:
     name: str
     poses: Tensor
     gt: Tensor
-    metrics: dict[str, float]
+    metrics: dict[str, Any]
     window: Tensor | None = None
 
 
@@ -142,26 +144,44 @@ def evaluate_model(
     tag: str = "eval",
     others: Mapping[str, Mapping[str, Tensor]] | None = None,
 ) -> dict[str, Any]:
-    """ATE / RPE of ``model`` on each sequence (with ground truth) and pooled over all of them.
+    """ATE / RPE (and depth, where there is ground truth) of ``model`` on each sequence, and pooled.
 
-    Returns ``{"sequences": {name: {ate_rmse, ..., num_poses}}, "ate_rmse": pooled, ...}``. With
-    ``plot_dir`` (and ``section.plot``) a top-down plot per sequence goes to
-    ``plot_dir/<tag>_<name>.png``, drawing also ``others[label][name]`` trajectories (e.g. baselines),
-    each aligned to the ground truth like the estimate.
+    Returns ``{"sequences": {name: {ate_rmse, ..., num_poses, depth?}}, "ate_rmse": pooled, ...,
+    "depth"?: pooled}``; ``depth`` holds ``abs_rel, sq_rel, rmse, rmse_log, a1, a2, a3, frames,
+    scaling`` and is left out where no frame has ground-truth depth. With ``plot_dir`` (and
+    ``section.plot``) a top-down plot per sequence goes to ``plot_dir/<tag>_<name>.png``, drawing also
+    ``others[label][name]`` trajectories (e.g. baselines), each aligned to the ground truth like the
+    estimate, and for sequences with depth a depth strip to ``plot_dir/<tag>_<name>_depth.png``.
     """
     scored = []
+    pooled_depth = depth_metric(section)
+    strips: list[tuple[str, SequenceDepth]] = []
     for spec in sequences:
         sequence = open_sequence(spec)
         gt = _ground_truth(sequence)
-        trajectory = predict_sequence(model, sequence, section)
+        reader = depth_reader(sequence)
+        depth = None
+        if reader is not None:
+            wanted = torch.linspace(0, len(sequence) - 1, STRIP_FRAMES).round().long().tolist()
+            depth = SequenceDepth(reader, section, pooled_depth, set(wanted))
+        trajectory = predict_sequence(model, sequence, section, on_frame=depth)
         gt = gt[trajectory.frame_ids]
-        metrics = score_trajectory(trajectory.poses, gt, section.align)
+        metrics: dict[str, Any] = score_trajectory(trajectory.poses, gt, section.align)
+        if depth is not None and (result := depth.summary()) is not None:
+            metrics["depth"] = result
+            strips.append((sequence.name, depth))
         scored.append(ScoredTrajectory(sequence.name, trajectory.poses, gt, metrics, trajectory.window))
     if plot_dir is not None and section.plot:
         for item in scored:
             extra = {label: runs[item.name] for label, runs in (others or {}).items() if item.name in runs}
             plot_scored(item, plot_dir / f"{tag}_{item.name}.png", section.align, extra)
-    return _summary(scored, section.align)
+        for name, depth in strips:
+            depth.save_strip(plot_dir / f"{tag}_{name}_depth.png", tag)
+    summary = _summary(scored, section.align)
+    pooled = depth_summary(pooled_depth, section)
+    if pooled is not None:
+        summary["depth"] = pooled
+    return summary
 
 
 def plot_scored(

@@ -23,6 +23,7 @@ from gpa_adapt.data import FrameSequence, open_sequence
 from gpa_adapt.errors import ConfigError
 from gpa_adapt.files import atomic_write_text
 from gpa_adapt.recipe import Recipe, load_recipe, recipe_to_dict, recipe_to_yaml
+from gpa_adapt.report import write_report
 
 __all__ = ["SequenceCache", "build_datamodule", "build_trainer", "fit", "is_rank_zero", "validate"]
 
@@ -120,10 +121,19 @@ def build_trainer(
 
 
 def _metrics_line(tag: str, metrics: dict[str, Any]) -> str:
-    return (
+    """The trajectory line of a reading, and its depth line when the sequences have depth."""
+    line = (
         f"[{tag:>10}] ATE rmse {metrics['ate_rmse']:.4f} m   "
         f"RPE trans rmse {metrics['rpe_trans_rmse']:.4f} m   "
         f"RPE rot rmse {metrics['rpe_rot_rmse']:.4f} deg   ({len(metrics['sequences'])} sequence(s))"
+    )
+    depth = metrics.get("depth")
+    if not depth:
+        return line
+    return line + (
+        f"\n[{tag:>10}] depth AbsRel {depth['abs_rel']:.4f}  SqRel {depth['sq_rel']:.4f}  "
+        f"RMSE {depth['rmse']:.4f} m  RMSElog {depth['rmse_log']:.4f}  a1 {depth['a1']:.4f}  "
+        f"a2 {depth['a2']:.4f}  a3 {depth['a3']:.4f}  ({depth['frames']} frames, {depth['scaling']} scaling)"
     )
 
 
@@ -230,7 +240,8 @@ def fit(
         )
         say(_metrics_line("after", summary["after"]))
     atomic_write_text(run_dir / "summary.json", json.dumps(summary, indent=2, default=str) + "\n")
-    say(f"adapted checkpoint: {adapted}\nsummary: {run_dir / 'summary.json'}")
+    report = write_report(run_dir, json.loads((run_dir / "summary.json").read_text()))
+    say(f"adapted checkpoint: {adapted}\nsummary: {run_dir / 'summary.json'}\nreport: {report}")
     return summary
 
 
@@ -243,7 +254,8 @@ def validate(
 ) -> dict[str, Any]:
     """The self-supervised objective on the validation windows (the training data when there is no
     ``data.val``) and the metrics of ``eval.sequences`` with the baselines, for ``module`` (default:
-    the recipe's backbone as it is). Returns ``{"objective": {...}, "eval": {...}, "baselines": {...}}``."""
+    the recipe's backbone as it is). Returns ``{"objective": {...}, "eval": {...}, "baselines": {...}}``,
+    also written to ``run_dir/summary.json`` with ``report.html`` beside it."""
     recipe = recipe if isinstance(recipe, Recipe) else load_recipe(recipe)
     say = say or (lambda line: print(line, flush=True) if is_rank_zero() else None)
     _set_threads(recipe)
@@ -266,4 +278,8 @@ def validate(
             module, sequences, module.recipe.eval, plot_dir=run_dir, tag="validate", others=others
         )
         say(_metrics_line("eval", results["eval"]))
+    if is_rank_zero():
+        summary = {"run_dir": str(run_dir), "recipe": recipe_to_dict(module.recipe), **results}
+        atomic_write_text(run_dir / "summary.json", json.dumps(summary, indent=2, default=float) + "\n")
+        write_report(run_dir, json.loads((run_dir / "summary.json").read_text()))
     return results

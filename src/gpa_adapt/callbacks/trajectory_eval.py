@@ -13,7 +13,9 @@ from typing import Any
 import lightning.pytorch as pl
 import torch
 
+from gpa_adapt.adapt.depth_scores import SequenceDepth, depth_metric
 from gpa_adapt.adapt.evaluate import ScoredTrajectory, plot_scored, predict_sequence, score_trajectory
+from gpa_adapt.data import depth_reader
 from gpa_adapt.inference import ChainedFrame, default_overlap, plot_trajectories_topdown, save_depth_strip
 from gpa_adapt.recipe import EvalSection
 
@@ -27,10 +29,11 @@ class TrajectoryEvalCallback(pl.Callback):
     sequence with chained inference (``pl_module.predict_window``), log ATE / RPE and save plots.
 
     Logged (rank 0, via ``pl_module.log``): ``{prefix}/{name}/ate_rmse``, ``.../rpe_trans_rmse``,
-    ``.../rpe_rot_rmse`` (after ``eval_align`` alignment) for sequences with ground truth. Saved under
-    ``{run folder}/{subdir}/``: ``{name}_step{N:07d}_traj.png`` (top-down, aligned estimate vs GT,
-    coloured per window) and ``{name}_step{N:07d}_depth.png`` (a strip of depth maps). The run folder is
-    ``trainer.log_dir`` or ``trainer.default_root_dir``.
+    ``.../rpe_rot_rmse`` (after ``eval_align`` alignment) for sequences with ground truth, and
+    ``.../depth_abs_rel``, ``.../depth_a1`` for sequences with ground-truth depth (median scaling).
+    Saved under ``{run folder}/{subdir}/``: ``{name}_step{N:07d}_traj.png`` (top-down, aligned estimate
+    vs GT, one chained line with the window starts marked) and ``{name}_step{N:07d}_depth.png`` (a
+    strip of depth maps). The run folder is ``trainer.log_dir`` or ``trainer.default_root_dir``.
 
     Args:
         sequences: sequence objects / specs (named by their ``name``), or a mapping name -> sequence.
@@ -120,25 +123,35 @@ class TrajectoryEvalCallback(pl.Callback):
         n = len(sequence) if self.max_frames is None else min(self.max_frames, len(sequence))
         wanted = set(torch.linspace(0, n - 1, max(1, self.depth_frames)).round().long().tolist())
 
-        def keep_some(frame: ChainedFrame, image: torch.Tensor) -> None:
-            if frame.frame_id in wanted:
-                strip.append((frame.depth.float(), image))
-
         section = EvalSection(
             window=self.window,
             overlap=self.overlap if self.overlap is not None else default_overlap(self.window),
             align=self.eval_align,
             resize=list(self.resize) if isinstance(self.resize, list | tuple) else None,
         )
+        reader = depth_reader(sequence)
+        depth = SequenceDepth(reader, section, depth_metric(section), set()) if reader is not None else None
+
+        def sink(frame: ChainedFrame, image: torch.Tensor) -> None:
+            if self.save_plots and frame.frame_id in wanted:
+                strip.append((frame.depth.float(), image))
+            if depth is not None:
+                depth(frame, image)
+
         traj = predict_sequence(
             pl_module,
             sequence,
             section,
-            on_frame=keep_some if self.save_plots else None,
+            on_frame=sink if self.save_plots or depth is not None else None,
             max_frames=self.max_frames,
             chain_align=self.align,
         )
         metrics: dict[str, Any] = {"num_poses": len(traj)}
+        depth_result = depth.summary() if depth is not None else None
+        if depth_result is not None:
+            metrics["depth"] = depth_result
+            for key in ("abs_rel", "a1"):
+                pl_module.log(f"{self.prefix}/{name}/depth_{key}", depth_result[key], rank_zero_only=True)
         scored = None
         if traj.gt_poses is not None:
             scored = ScoredTrajectory(

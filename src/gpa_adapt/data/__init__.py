@@ -4,7 +4,8 @@
 generic image folder, or the in-memory synthetic streets of :mod:`gpa_adapt.synth`) and returns a
 sequence with ``len()``, ``frame(i)``, ``K``, ``timestamps``, ``gt_poses`` and ``name``. Cameras with
 lens distortion (radtan or fisheye, :mod:`gpa_adapt.data.distortion`) are undistorted on read, so ``K``
-is always the pinhole K of the frames ``frame(i)`` returns.
+is always the pinhole K of the frames ``frame(i)`` returns. Ground-truth depth, where a sequence has
+it (rendered, or KITTI's annotated depth maps), comes from ``gt_depth(i)`` (:mod:`.gt_depth`).
 :func:`windows` cuts ordered windows for inference and :class:`VideoWindowDataModule` serves random
 training windows and ordered validation/prediction windows to Lightning. New layouts are one class
 decorated with :func:`register_layout`. The data module (and Lightning) is imported on first use.
@@ -17,6 +18,7 @@ from typing import Any
 
 from gpa_adapt.data import boreas, brno, folder, kitti, synth, video  # noqa: F401  (register the layouts)
 from gpa_adapt.data.distortion import LensDistortion, parse_distortion
+from gpa_adapt.data.gt_depth import KITTI_DEPTH_SCALE, DepthFiles, depth_reader, read_kitti_depth_png
 from gpa_adapt.data.imagefiles import ImageFileSequence
 from gpa_adapt.data.sequence import (
     ArrayFrameSequence,
@@ -46,7 +48,9 @@ _DATAMODULE_NAMES = ("RandomWindowSampler", "VideoWindowDataModule", "WindowData
 __all__ = [
     *_DATAMODULE_NAMES,
     "KEEP_ASPECT",
+    "KITTI_DEPTH_SCALE",
     "ArrayFrameSequence",
+    "DepthFiles",
     "FrameSequence",
     "GeometryPlan",
     "ImageFileSequence",
@@ -57,6 +61,7 @@ __all__ = [
     "WindowAugment",
     "WindowReader",
     "check_window_fits",
+    "depth_reader",
     "detect_layout",
     "flip_window",
     "list_layouts",
@@ -64,6 +69,7 @@ __all__ = [
     "parse_distortion",
     "parse_spec",
     "plan_geometry",
+    "read_kitti_depth_png",
     "register_layout",
     "resize_depth_nearest",
     "truncate",

@@ -11,6 +11,8 @@ Side files (all optional, looked up in the folder itself):
 - timestamps: ``times.txt`` (one value in seconds per line); else the ``fps=`` option; else the
   timestamps of a TUM poses file; else 10 Hz (KITTI's rate), logged.
 - ground truth: ``poses.txt`` or ``groundtruth.txt`` in KITTI (12 numbers) or TUM format, or ``poses=``.
+- ground-truth depth: KITTI annotated depth PNGs at ``<drive>/proj_depth/groundtruth/<camera>`` beside a
+  KITTI raw ``<drive>/<camera>/data`` folder, or ``depth=FOLDER`` (:mod:`gpa_adapt.data.gt_depth`).
 """
 
 from __future__ import annotations
@@ -24,6 +26,7 @@ import torch
 
 from gpa_adapt.data.calibration import resolve_calibration
 from gpa_adapt.data.frame_meta import check_poses, check_timestamps, read_times_file, timestamps_from_fps
+from gpa_adapt.data.gt_depth import folder_depth
 from gpa_adapt.data.imagefiles import IMAGE_SUFFIXES, ImageFileSequence, list_images, read_rgb
 from gpa_adapt.data.sequence import register_layout
 from gpa_adapt.data.undistort import UndistortedSequence, undistort_sequence
@@ -81,6 +84,7 @@ class FolderLayout:
         poses: str | Path | None = None,
         check: str = "headers",
         name: str | None = None,
+        depth: str | Path | None = None,
     ) -> ImageFileSequence | UndistortedSequence:
         files = list_images(path)
         if not files:
@@ -96,7 +100,10 @@ class FolderLayout:
             gt_poses, pose_stamps = read_poses(poses_path, len(files))
         times_path = Path(times) if times is not None else _first_file(path, ("times.txt",))
         timestamps = frame_timestamps(len(files), times_path, fps, pose_stamps, where)
+        gt_depth = folder_depth(files, path, image_hw, depth, where)
         sequence = ImageFileSequence(files, camera.K, timestamps, gt_poses, name or path.name, check)
+        if gt_depth is not None:
+            sequence.gt_depth = gt_depth
         return undistort_sequence(sequence, camera.distortion, where)
 
 

@@ -13,6 +13,10 @@ Small variant (e.g. the ``kitti-06-clip`` folder): ``image_l`` / ``image_r`` fol
 cameras, so ``P0`` / ``P1``), a ``calib.txt`` whose 12-number lines carry no ``P0:`` labels (named
 ``P0``, ``P1``, ... in order), ``poses.txt`` next to it and no ``times.txt``: timestamps then step by
 ``1 / fps`` with ``fps=10`` (KITTI's rate).
+
+Ground-truth depth (optional): ``depth=FOLDER`` of KITTI annotated 16-bit depth PNGs named like the
+frames, or ``proj_depth/groundtruth/image_<camera>`` inside the sequence folder
+(:mod:`gpa_adapt.data.gt_depth`).
 """
 
 from __future__ import annotations
@@ -27,6 +31,7 @@ from gpa_adapt.data.calibration import as_intrinsics, read_projection_lines
 from gpa_adapt.data.folder import read_poses
 from gpa_adapt.data.frame_meta import check_timestamps, read_times_file
 from gpa_adapt.data.frame_meta import timestamps_from_fps as _fps_times
+from gpa_adapt.data.gt_depth import folder_depth
 from gpa_adapt.data.imagefiles import ImageFileSequence, list_images
 from gpa_adapt.data.sequence import register_layout
 from gpa_adapt.errors import ConfigError, DataError
@@ -73,6 +78,7 @@ class KittiLayout:
         lever_arm: bool = False,
         check: str = "headers",
         name: str | None = None,
+        depth: str | Path | None = None,
     ) -> ImageFileSequence:
         seq_dir = cls._sequence_folder(path, sequence)
         cameras = _camera_folders(seq_dir)
@@ -107,7 +113,11 @@ class KittiLayout:
             gt_poses = gt_poses @ _camera_offset(projection)
         prefix = "kitti-" if seq_dir.parent.name == "sequences" else ""
         label_name = name or f"{prefix}{seq_dir.name}-image_{camera}"
-        return ImageFileSequence(files, K_tensor, timestamps, gt_poses, label_name, check)
+        sequence = ImageFileSequence(files, K_tensor, timestamps, gt_poses, label_name, check)
+        gt_depth = folder_depth(files, cameras[camera], sequence.image_size, depth, f"KITTI {seq_dir}")
+        if gt_depth is not None:
+            sequence.gt_depth = gt_depth
+        return sequence
 
     @staticmethod
     def _sequence_folder(path: Path, sequence: str | int | None) -> Path:

@@ -4,7 +4,8 @@ A sequence is an ordered list of frames from one camera with fixed intrinsics: `
 ``seq.frame(i)`` a ``(3, H, W)`` float RGB tensor in ``[0, 1]``, ``seq.K`` the ``(3, 3)`` intrinsics of
 those frames, ``seq.timestamps`` ``(N,)`` float64 seconds, ``seq.gt_poses`` ``(N, 4, 4)`` float64
 camera-to-world or None, and ``seq.name``. File-backed sequences may also offer the fast path of
-:class:`ArrayFrameSequence`. Each on-disk layout is one small class registered with
+:class:`ArrayFrameSequence`, and sequences with ground-truth depth a ``gt_depth(i)`` method
+(:mod:`gpa_adapt.data.gt_depth`). Each on-disk layout is one small class registered with
 :func:`register_layout`; :func:`open_sequence` picks the layout (detected or named) and opens it.
 """
 
@@ -269,6 +270,8 @@ class _Truncated:
         self.name = getattr(sequence, "name", "sequence")
         if callable(getattr(sequence, "frame_array", None)):  # keep the ArrayFrameSequence fast path
             self.frame_array = sequence.frame_array
+        if callable(getattr(sequence, "gt_depth", None)):
+            self.gt_depth = sequence.gt_depth
 
     def __len__(self) -> int:
         return self._n

@@ -22,6 +22,7 @@ import numpy as np
 import torch
 
 from gpa_adapt.data.distortion import LensDistortion
+from gpa_adapt.data.gt_depth import depth_reader
 from gpa_adapt.errors import DataError
 
 __all__ = ["UndistortedSequence", "Undistortion", "undistort_sequence"]
@@ -53,12 +54,14 @@ class Undistortion:
         self.zoom = self._smallest_valid_zoom(self._K_start)
         self.K = _zoomed(self._K_start, self.zoom)
         self._maps: tuple[np.ndarray, np.ndarray] | None = None
+        self._depth_maps: tuple[np.ndarray, np.ndarray] | None = None
         self._check_full_maps()
         self._check_monotonic()
 
     def __getstate__(self) -> dict[str, Any]:
         state = self.__dict__.copy()
         state["_maps"] = None  # recomputed in each process (tens of MB at 1920x1200)
+        state["_depth_maps"] = None
         return state
 
     def __repr__(self) -> str:
@@ -196,6 +199,19 @@ class Undistortion:
         map1, map2 = self.maps()
         return cv2.remap(image, map1, map2, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
 
+    def apply_depth(self, depth: np.ndarray) -> np.ndarray:
+        """``(H, W)`` recorded z-depth -> the undistorted view's, by nearest neighbour (0 stays "none").
+
+        Undistortion keeps the optical centre and axis, so a point's z-depth is the same in both views.
+        """
+        if self._depth_maps is None:
+            self._depth_maps = self._float_maps()
+        map_x, map_y = self._depth_maps
+        return cv2.remap(
+            np.ascontiguousarray(depth, dtype=np.float32), map_x, map_y, cv2.INTER_NEAREST,
+            borderMode=cv2.BORDER_CONSTANT, borderValue=0.0,
+        )  # fmt: skip
+
 
 def _zoomed(K: np.ndarray, zoom: float) -> np.ndarray:
     out = K.copy()
@@ -227,6 +243,9 @@ class UndistortedSequence:
         self.timestamps = base.timestamps
         self.gt_poses = base.gt_poses
         self.image_size: tuple[int, int] = undistortion.image_hw
+        base_depth = depth_reader(base)
+        if base_depth is not None:
+            self.gt_depth = lambda index: _undistorted_depth(base_depth(index), undistortion)
 
     def __len__(self) -> int:
         return len(self.base)
@@ -252,6 +271,10 @@ class UndistortedSequence:
         image = self.frame_array(index)
         tensor = torch.from_numpy(np.ascontiguousarray(image)).permute(2, 0, 1).float()
         return tensor.div_(255.0) if image.dtype == np.uint8 else tensor
+
+
+def _undistorted_depth(depth: torch.Tensor | None, undistortion: Undistortion) -> torch.Tensor | None:
+    return None if depth is None else torch.from_numpy(undistortion.apply_depth(depth.numpy()))
 
 
 def undistort_sequence(sequence: Any, distortion: LensDistortion | None, where: str = "camera") -> Any:

@@ -21,7 +21,13 @@ from gpa_adapt.inference.chaining import (
 from gpa_adapt.inference.graph_prediction import FrameReader
 from gpa_adapt.inference.loops import LoopCandidate, LoopCheck, LoopClosure, LoopVerifier, loop_candidates
 from gpa_adapt.inference.outputs import LOOPS_HEADER, PlyWriter, read_depth_png, write_depth, write_loops
-from gpa_adapt.inference.plotting import colorize_depth, plot_trajectories_topdown, save_depth_strip
+from gpa_adapt.inference.plotting import (
+    colorize_depth,
+    colorize_error,
+    plot_trajectories_topdown,
+    save_depth_comparison,
+    save_depth_strip,
+)
 from gpa_adapt.inference.pose_graph import LOOP_KERNELS, PoseGraph
 from gpa_adapt.inference.predict import default_overlap, predict_trajectory, run_prediction
 from gpa_adapt.inference.types import (
@@ -56,6 +62,7 @@ __all__ = [
     "capture_descriptors",
     "chain_windows",
     "colorize_depth",
+    "colorize_error",
     "default_overlap",
     "find_patch_embed",
     "fit_overlap",
@@ -66,6 +73,7 @@ __all__ = [
     "predict_trajectory",
     "read_depth_png",
     "run_prediction",
+    "save_depth_comparison",
     "save_depth_strip",
     "vggt_outputs_to_prediction",
     "write_depth",

@@ -2,7 +2,8 @@
 
 Layers as in torchmetrics: ``errors`` (raw per-frame errors) -> ``functional`` (aligned pair ->
 metrics) -> ``trajectory`` (``Metric`` classes, DDP-safe states); ``evaluate`` reads files and prints.
-Depth: ``depth`` (functional, the Monodepth2 protocol) -> ``depth_metric`` (:class:`DepthErrors`).
+Depth: ``depth`` (functional, the Monodepth2 protocol) -> ``depth_metric`` (:class:`DepthErrors`);
+``depth_files`` scores folders of predicted depth maps.
 """
 
 from gpa_adapt.metrics.align import ALIGN_MODES, Similarity, align_trajectory, umeyama
@@ -14,6 +15,7 @@ from gpa_adapt.metrics.depth import (
     depth_errors,
     depth_valid_mask,
 )
+from gpa_adapt.metrics.depth_files import evaluate_depth_files, format_depth_table, read_predicted_depth
 from gpa_adapt.metrics.depth_metric import DepthErrors
 from gpa_adapt.metrics.errors import (
     KITTI_SEGMENT_LENGTHS,
@@ -48,13 +50,16 @@ __all__ = [
     "depth_valid_mask",
     "devkit_rotation_angle",
     "error_statistics",
+    "evaluate_depth_files",
     "evaluate_files",
     "evaluate_trajectories",
+    "format_depth_table",
     "format_results_table",
     "kitti_segment_errors",
     "path_length",
     "position_errors",
     "prepare_pair",
+    "read_predicted_depth",
     "relative_pose_errors",
     "rpe_pairs",
     "umeyama",

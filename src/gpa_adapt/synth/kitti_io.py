@@ -3,7 +3,9 @@
 Layout under ``root``::
 
     sequences/SS/image_2/000000.png ...   8-bit RGB frames
-    sequences/SS/depth/000000.png ...     16-bit depth in millimetres (0 = sky or beyond 65.535 m)
+    sequences/SS/proj_depth/groundtruth/image_2/000000.png ...
+                                          ground-truth depth as KITTI annotates it: 16-bit, metres x 256
+                                          (0 = sky or beyond 255.99 m), found by the KITTI loader
     sequences/SS/calib.txt                P0..P3 and Tr lines, 12 numbers each (K in P0 and P2)
     sequences/SS/times.txt                one timestamp [s] per frame
     poses/SS.txt                          12 numbers per frame: the top 3x4 of camera-to-world
@@ -22,12 +24,14 @@ import cv2
 import numpy as np
 import torch
 
+from gpa_adapt.data.gt_depth import KITTI_DEPTH_SCALE
 from gpa_adapt.errors import DataError
 
 __all__ = ["read_kitti", "write_kitti"]
 
 _BASELINE = 0.54
-_MAX_DEPTH_MM = 65535
+_MAX_DEPTH_STORED = 65535
+DEPTH_FOLDER = Path("proj_depth") / "groundtruth" / "image_2"
 
 
 def _row(matrix: np.ndarray) -> str:
@@ -39,7 +43,8 @@ def write_kitti(seq: Any, root: str | Path, name: str = "00") -> Path:
 
     Returns the sequence folder ``root/sequences/<name>``.
 
-    Depth is written when the sequence has a ``depth`` attribute; depth beyond 65.535 m becomes 0.
+    Depth is written when the sequence has a ``depth`` attribute (KITTI's annotated-depth format, read
+    back by ``open_sequence`` as the sequence's ground-truth depth); depth beyond 255.99 m becomes 0.
     """
     root = Path(root)
     folder = root / "sequences" / name
@@ -60,14 +65,14 @@ def write_kitti(seq: Any, root: str | Path, name: str = "00") -> Path:
         (root / "poses" / f"{name}.txt").write_text("".join(_row(p) + "\n" for p in rows))
     depth = getattr(seq, "depth", None)
     if depth is not None:
-        (folder / "depth").mkdir(exist_ok=True)
+        (folder / DEPTH_FOLDER).mkdir(parents=True, exist_ok=True)
     for i in range(len(seq)):
         rgb = (seq.frame(i).clamp(0, 1).permute(1, 2, 0).numpy() * 255.0).round().astype(np.uint8)
         cv2.imwrite(str(folder / "image_2" / f"{i:06d}.png"), cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR))
         if depth is not None:
-            millimetres = np.round(np.asarray(depth[i], dtype=np.float64) * 1000.0)
-            millimetres[(millimetres > _MAX_DEPTH_MM) | (millimetres < 0)] = 0
-            cv2.imwrite(str(folder / "depth" / f"{i:06d}.png"), millimetres.astype(np.uint16))
+            stored = np.round(np.asarray(depth[i], dtype=np.float64) * KITTI_DEPTH_SCALE)
+            stored[(stored > _MAX_DEPTH_STORED) | (stored < 0)] = 0
+            cv2.imwrite(str(folder / DEPTH_FOLDER / f"{i:06d}.png"), stored.astype(np.uint16))
     return folder
 
 
@@ -115,11 +120,10 @@ def read_kitti(root: str | Path, name: str = "00") -> dict[str, Any]:
         raise DataError(f"{folder / 'image_2'} holds no .png frames")
     images = np.stack([cv2.cvtColor(_read_image(p, cv2.IMREAD_COLOR), cv2.COLOR_BGR2RGB) for p in frames])
     depth = None
-    if (folder / "depth").is_dir():
-        depth_frames = [folder / "depth" / p.name for p in frames]
-        depth = (
-            np.stack([_read_image(p, cv2.IMREAD_UNCHANGED) for p in depth_frames]).astype(np.float32) / 1000.0
-        )
+    if (folder / DEPTH_FOLDER).is_dir():
+        depth_frames = [folder / DEPTH_FOLDER / p.name for p in frames]
+        stored = np.stack([_read_image(p, cv2.IMREAD_UNCHANGED) for p in depth_frames]).astype(np.float32)
+        depth = stored / KITTI_DEPTH_SCALE
     times_path = folder / "times.txt"
     lines = [ln for ln in times_path.read_text().splitlines() if ln.strip()] if times_path.is_file() else []
     timestamps = np.array([_numbers(ln, times_path, i + 1, 1)[0] for i, ln in enumerate(lines)])

@@ -50,6 +50,10 @@ class SynthSequence:
             raise IndexError(f"frame index {index} out of range for {self.name} with {len(self)} frames")
         return self.images[index]
 
+    def gt_depth(self, index: int) -> Tensor:
+        """Exact rendered z-depth ``(H, W)`` float32 of frame ``index`` (0 on sky: no surface)."""
+        return self.depth[index]
+
     @property
     def gt_poses(self) -> Tensor:
         """Ground-truth camera-to-world poses ``(N, 4, 4)`` float64 (same as :attr:`poses`)."""
