@@ -165,7 +165,7 @@ def test_kitti_layout_round_trip(tmp_path):
     assert all(len(line.split(":")[1].split()) == 12 for line in calib_lines)
     pose_rows = (tmp_path / "poses" / "07.txt").read_text().splitlines()
     assert len(pose_rows) == 6 and all(len(row.split()) == 12 for row in pose_rows)
-    depth_png = cv2.imread(str(folder / "depth" / "000000.png"), cv2.IMREAD_UNCHANGED)
+    depth_png = cv2.imread(str(folder / "proj_depth/groundtruth/image_2/000000.png"), cv2.IMREAD_UNCHANGED)
     assert depth_png.dtype == np.uint16 and depth_png.shape == (48, 156)
 
     back = read_kitti(tmp_path, name="07")
@@ -174,10 +174,10 @@ def test_kitti_layout_round_trip(tmp_path):
     torch.testing.assert_close(back["calib"]["P0"], back["calib"]["P2"])
     torch.testing.assert_close(back["timestamps"], seq.timestamps, atol=1e-9, rtol=0)
     assert float((back["images"] - seq.images).abs().max()) <= 0.5 / 255 + 1e-6
-    representable = seq.depth < 65.5
+    representable = seq.depth < 255.99  # KITTI annotated depth: metres x 256 in 16 bits
     error = (back["depth"] - seq.depth).abs()
-    assert float(error[representable].max()) <= 0.0005 + 1e-6
-    assert (back["depth"][seq.depth > 65.536] == 0).all() and (back["depth"][seq.depth == 0] == 0).all()
+    assert float(error[representable].max()) <= 0.5 / 256 + 1e-5
+    assert (back["depth"][seq.depth > 256.0] == 0).all() and (back["depth"][seq.depth == 0] == 0).all()
 
 
 def test_same_seed_same_output_different_seed_different_world():
