@@ -35,6 +35,7 @@ def test_fit_writes_the_run_folder(tiny_run):
         "adapted.safetensors",
         "checkpoints/last.ckpt",
         "logs/metrics.csv",
+        "report.html",
     ):
         assert (tiny_run / name).is_file(), name
     summary = json.loads((tiny_run / "summary.json").read_text())

@@ -78,8 +78,10 @@ def test_validate_writes_summary_with_depth_and_a_self_contained_report(validate
     assert 0 < depth["abs_rel"] < 2 and 0 <= depth["a1"] <= depth["a2"] <= depth["a3"] <= 1
     assert summary["eval"]["sequences"]["synth-clear-seed3"]["depth"]["abs_rel"] == depth["abs_rel"]
     assert "depth" not in summary["baselines"]["constant_velocity"]
+    page = (validate_run / "report.html").read_text()
+    assert "depth_scaling: median" in page.split("Resolved recipe")[1]  # the recipe, from summary.json
     parser = Cells()
-    parser.feed((validate_run / "report.html").read_text())
+    parser.feed(page)
     assert parser.urls and all(url.startswith("data:image/png;base64,") for url in parser.urls)
     assert not parser.tags & {"script", "link", "iframe", "object"}
     assert "eval.depth.abs_rel" in parser.cells and "baselines.opencv_vo.ate_rmse" in parser.cells

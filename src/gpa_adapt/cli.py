@@ -1,7 +1,7 @@
 """The ``gpa-adapt`` command: the sub-parsers, built from each command's argument data, and ``main``.
 
 ``fit`` -> :func:`gpa_adapt.adapt.fit` (writes ``RUN/config.yaml``, ``logs/metrics.csv``,
-``checkpoints/last.ckpt``, ``adapted.safetensors``, ``summary.json``, trajectory plots);
+``checkpoints/last.ckpt``, ``adapted.safetensors``, ``summary.json``, ``report.html``, plots);
 ``validate`` -> :func:`gpa_adapt.adapt.validate`; ``predict`` -> :func:`gpa_adapt.inference.run_prediction`;
 ``eval`` -> :func:`gpa_adapt.metrics.evaluate_files` (``--baseline``:
 :func:`gpa_adapt.baselines.evaluate_baseline`); ``export`` -> :func:`gpa_adapt.adapt.load_module`

@@ -22,6 +22,8 @@ from collections.abc import Iterable, Mapping
 from pathlib import Path
 from typing import Any
 
+import yaml
+
 from gpa_adapt.errors import DataError
 from gpa_adapt.files import atomic_write_text
 
@@ -70,7 +72,8 @@ CURVE_COLUMNS = (
     "train/automask_fraction",
     "train/valid_fraction",
 )
-"""Logged columns drawn as learning curves (when present), with every ``val/*`` column and the first LR."""
+"""Logged columns drawn as learning curves (when present with two or more points), with their ``val/``
+counterparts and the first learning rate."""
 
 STYLE = """
 body{font:14px/1.45 system-ui,sans-serif;margin:24px auto;max-width:1180px;color:#222;padding:0 16px}
@@ -81,7 +84,7 @@ td{text-align:right;font-variant-numeric:tabular-nums}
 td.name{text-align:left} td.na{color:#aaa;text-align:center} tr.net td.name{font-weight:600}
 th.group{border-bottom:2px solid #bbb} .meta,.note{color:#555} .note{font-size:13px;max-width:980px}
 figure{display:inline-block;margin:6px 14px 10px 0;vertical-align:top} figcaption{font-size:13px;color:#444}
-img{max-width:100%} figure.traj img{width:360px} figure.strip img{width:880px;image-rendering:pixelated}
+img{max-width:100%} figure.traj img{width:480px} figure.strip img{width:880px;image-rendering:pixelated}
 pre{background:#f7f7f7;padding:10px;font-size:12px;overflow:auto}
 svg{background:#fff;border:1px solid #ddd}
 """
@@ -191,10 +194,9 @@ def read_metrics_logs(run_dir: Path) -> dict[str, list[tuple[float, float]]]:
 
 
 def _curve_columns(series: Mapping[str, Any]) -> list[str]:
-    chosen = [c for c in CURVE_COLUMNS if c in series]
-    chosen += sorted(c for c in series if c.startswith("val/"))
-    lr = sorted(c for c in series if c.startswith("lr-"))
-    return chosen + lr[:1]
+    wanted = [*CURVE_COLUMNS, *(f"val/{c.split('/', 1)[1]}" for c in CURVE_COLUMNS)]
+    wanted += sorted(c for c in series if c.startswith("lr-"))[:1]
+    return [c for c in wanted if len(series.get(c, ())) >= 2]
 
 
 def svg_curve(title: str, points: list[tuple[float, float]], width: int = 330, height: int = 170) -> str:
@@ -244,8 +246,12 @@ def _meta(summary: Mapping[str, Any], run_dir: Path) -> str:
         ("effective_steps", "effective steps"),
         ("checkpoint", "checkpoint"),
     ):
-        if summary.get(key) is not None:
-            parts.append(f"{label} <code>{html.escape(str(summary[key]))}</code>")
+        value = summary.get(key)
+        if value is None:
+            continue
+        if key == "checkpoint" and Path(str(value)).resolve().parent == run_dir.resolve():
+            value = Path(str(value)).name  # inside the run folder: its name says it
+        parts.append(f"{label} <code>{html.escape(str(value))}</code>")
     return '<p class="meta">' + " · ".join(parts) + "</p>"
 
 
@@ -307,7 +313,7 @@ def render_report(run_dir: str | os.PathLike[str], summary: Mapping[str, Any] | 
     strips = _figures(run_dir, names, readings, "_depth", "strip")
     if strips:
         parts += [
-            "<h2>Depth before and after</h2>",
+            "<h2>Depth against ground truth</h2>",
             '<p class="note">Each row one frame: image | ground truth | prediction, scaled as the metrics'
             " scale it | per-pixel absolute relative error |pred − GT| / GT (dark blue 0, yellow 0.5 and"
             " above; black: no ground truth). Depth colours share one inverse-depth scale per strip.</p>",
@@ -315,12 +321,21 @@ def render_report(run_dir: str | os.PathLike[str], summary: Mapping[str, Any] | 
         ]
     series = read_metrics_logs(run_dir) if (run_dir / "logs").is_dir() else {}
     columns = _curve_columns(series)
+    parts.append("<h2>Learning curves</h2>")
     if columns:
-        parts += ["<h2>Learning curves</h2>", '<p class="note">From logs/metrics.csv, by optimizer step.</p>']
+        parts.append('<p class="note">From logs/metrics.csv, by optimizer step.</p>')
         parts += [svg_curve(column, series[column]) for column in columns]
+    else:
+        parts.append('<p class="note">No training steps were logged (validate, or logging off).</p>')
     config = run_dir / "config.yaml"
     if config.is_file():
-        parts += ["<h2>Resolved recipe</h2>", f"<pre>{html.escape(config.read_text(encoding='utf-8'))}</pre>"]
+        recipe_text = config.read_text(encoding="utf-8")
+    elif isinstance(summary.get("recipe"), Mapping):
+        recipe_text = yaml.safe_dump(dict(summary["recipe"]), sort_keys=False)
+    else:
+        recipe_text = None
+    if recipe_text is not None:
+        parts += ["<h2>Resolved recipe</h2>", f"<pre>{html.escape(recipe_text)}</pre>"]
     parts.append("</body></html>\n")
     return "\n".join(parts)
 
