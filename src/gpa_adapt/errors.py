@@ -1,12 +1,13 @@
-"""Exceptions raised for bad user input.
+"""Exceptions raised for bad user input, failed writes and interrupted runs.
 
-Every error names the file, key or value at fault and what was expected. All of them are
-``ValueError`` subclasses so that generic callers can catch them without importing gpa-adapt.
+Every error names the file, key or value at fault and what was expected. The input errors are
+``ValueError`` subclasses so that generic callers can catch them without importing gpa-adapt;
+:class:`RunInterrupted` is not an error of the input and is no ``GPAError``.
 """
 
 from __future__ import annotations
 
-__all__ = ["CheckpointError", "ConfigError", "DataError", "GPAError"]
+__all__ = ["CheckpointError", "ConfigError", "DataError", "GPAError", "OutputError", "RunInterrupted"]
 
 
 class GPAError(ValueError):
@@ -23,3 +24,25 @@ class DataError(GPAError):
 
 class ConfigError(GPAError):
     """A recipe or command-line override is invalid (unknown key, wrong type or value)."""
+
+
+class OutputError(GPAError):
+    """A file could not be written (no space left, a quota or file-size limit, no permission).
+
+    Raised by :mod:`gpa_adapt.files` after it removed its temporary file: what the user had before is
+    unchanged. Not bad input but the environment, so the command line exits with status 1 for it.
+    """
+
+
+class RunInterrupted(Exception):  # noqa: N818 - it is an event, not a programming error
+    """A run stopped early on a signal (SIGTERM) at a step boundary, with a checkpoint to resume from.
+
+    ``signum`` is the signal; ``checkpoint`` the file ``fit --resume`` continues from (None when the
+    run stopped before training began); ``step`` the global step reached.
+    """
+
+    def __init__(self, message: str, *, signum: int, checkpoint: str | None = None, step: int = 0) -> None:
+        super().__init__(message)
+        self.signum = signum
+        self.checkpoint = checkpoint
+        self.step = step

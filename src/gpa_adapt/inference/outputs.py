@@ -13,28 +13,40 @@ import numpy as np
 import torch
 
 from gpa_adapt.errors import DataError
+from gpa_adapt.files import atomic_open, atomic_write_text, write_image
 from gpa_adapt.geometry.camera import backproject
 from gpa_adapt.inference.types import ChainedFrame
 
-__all__ = ["LOOPS_HEADER", "PlyWriter", "Progress", "read_depth_png", "write_depth", "write_loops"]
+__all__ = [
+    "LOOPS_HEADER",
+    "PlyWriter",
+    "Progress",
+    "read_depth_png",
+    "write_array",
+    "write_depth",
+    "write_loops",
+]
 
 DEPTH_PNG_SCALE = 1000.0
 """16-bit depth PNGs store millimetres (value / 1000 = metres); 0 means invalid; saturates at 65.535 m."""
 
 
 def write_depth(path: Path, depth: np.ndarray, fmt: str) -> Path:
-    """Write ``(H, W)`` metric depth as a 16-bit PNG in mm (``fmt="png"``) or float32 ``.npy``."""
+    """Write ``(H, W)`` metric depth as a 16-bit PNG in mm (``fmt="png"``) or float32 ``.npy``
+    (through the atomic writer: a depth file is complete or absent)."""
     if fmt == "png":
-        path = path.with_suffix(".png")
         mm = np.clip(np.nan_to_num(depth, nan=0.0, posinf=0.0) * DEPTH_PNG_SCALE, 0, 65535)
-        if not cv2.imwrite(str(path), np.round(mm).astype(np.uint16)):
-            raise DataError(f"could not write depth image {path}")
-    elif fmt == "npy":
-        path = path.with_suffix(".npy")
-        np.save(path, depth.astype(np.float32), allow_pickle=False)
-    else:
-        raise DataError(f"save_depth must be 'png', 'npy' or None, got {fmt!r}")
-    return path
+        return write_image(path.with_suffix(".png"), np.round(mm).astype(np.uint16))
+    if fmt == "npy":
+        return write_array(path.with_suffix(".npy"), depth.astype(np.float32))
+    raise DataError(f"save_depth must be 'png', 'npy' or None, got {fmt!r}")
+
+
+def write_array(path: Path, array: np.ndarray) -> Path:
+    """Write ``array`` as a ``.npy`` file (no pickle) through the atomic writer."""
+    with atomic_open(path, "wb") as handle:
+        np.save(handle, array, allow_pickle=False)
+    return Path(path)
 
 
 def read_depth_png(path: str | Path) -> np.ndarray:
@@ -103,7 +115,7 @@ class PlyWriter:
             "property uchar red\nproperty uchar green\nproperty uchar blue\nend_header\n"
         )
         self._tmp.seek(0)
-        with open(self.path, "wb") as out:
+        with atomic_open(self.path, "wb") as out:
             out.write(header.encode("ascii"))
             shutil.copyfileobj(self._tmp, out)
         self._tmp.close()
@@ -168,6 +180,4 @@ def write_loops(path: Path, records) -> Path:
             f"{r.i} {r.j} {r.similarity:.6f} {int(bool(r.accepted))} {r.residual:.6g} {r.agreement:.6g}"
             f" {(r.reason or '-').replace(' ', '_')}"
         )
-    path = Path(path)
-    path.write_text("\n".join(lines) + "\n")
-    return path
+    return atomic_write_text(path, "\n".join(lines) + "\n")

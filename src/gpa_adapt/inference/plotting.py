@@ -12,6 +12,7 @@ import numpy as np
 import torch
 
 from gpa_adapt.errors import DataError
+from gpa_adapt.files import write_image
 
 __all__ = ["colorize_depth", "plot_trajectories_topdown", "save_depth_strip"]
 
@@ -35,10 +36,7 @@ def _positions(traj, what: str) -> np.ndarray:
 
 
 def _write_png(path: Path, image: np.ndarray) -> Path:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    if not cv2.imwrite(str(path), image):
-        raise DataError(f"could not write image {path}")
-    return path
+    return write_image(path, image)
 
 
 def _loop_pairs(loops, count: int) -> np.ndarray:

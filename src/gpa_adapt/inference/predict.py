@@ -4,20 +4,20 @@ from __future__ import annotations
 
 import json
 import os
-import shutil
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
-import numpy as np
 import torch
 
 from gpa_adapt.errors import ConfigError, DataError
+from gpa_adapt.files import atomic_write_text
 from gpa_adapt.inference.adapters import as_window_predictor
 from gpa_adapt.inference.chaining import CHAIN_ALIGNS, TrajectoryChainer
 from gpa_adapt.inference.graph_prediction import predict_with_pose_graph
 from gpa_adapt.inference.loops import LoopClosure
-from gpa_adapt.inference.outputs import PlyWriter, Progress, write_depth, write_loops
+from gpa_adapt.inference.outputs import PlyWriter, Progress, write_array, write_depth, write_loops
+from gpa_adapt.inference.prediction_folder import MANIFEST, PredictionFolder
 from gpa_adapt.inference.types import ChainedFrame, TrajectoryPrediction, WindowPrediction
 from gpa_adapt.trajectory_io import write_kitti, write_tum
 
@@ -169,35 +169,6 @@ def predict_trajectory(
     )
 
 
-_OUTPUT_FILES = (
-    "poses.txt",
-    "poses_tum.txt",
-    "frame_ids.txt",
-    "points.ply",
-    "prediction.json",
-    "loops.txt",
-    "trajectory.png",
-)
-_OUTPUT_DIRS = ("depth", "conf")
-
-
-def _prepare_out_dir(out_dir: Path, overwrite: bool) -> None:
-    if out_dir.exists() and not out_dir.is_dir():
-        raise DataError(f"output folder {out_dir} exists and is not a folder")
-    if out_dir.is_dir() and any(out_dir.iterdir()):
-        if not overwrite:
-            raise DataError(
-                f"output folder {out_dir} is not empty; choose an empty folder or pass overwrite=True"
-                " (--overwrite) to replace its prediction files"
-            )
-        for name in _OUTPUT_FILES:
-            (out_dir / name).unlink(missing_ok=True)
-        for name in _OUTPUT_DIRS:
-            if (out_dir / name).is_dir():
-                shutil.rmtree(out_dir / name)
-    out_dir.mkdir(parents=True, exist_ok=True)
-
-
 def run_prediction(
     model: Any,
     sequence: Any,
@@ -224,7 +195,9 @@ def run_prediction(
     0 = invalid) or ``.npy`` (float32 metres) when ``save_depth``, ``conf/NNNNNN.npy`` when ``save_conf``,
     ``points.ply`` (binary little-endian, every ``ply_stride``-th pixel, lowest-confidence quarter
     dropped) when ``save_ply``, and ``prediction.json`` (settings and per-window scales). Depth is in the
-    chained trajectory's scale. A non-empty ``out_dir`` is refused unless ``overwrite``.
+    chained trajectory's scale; ``prediction.json`` lists under ``files`` every file written. A
+    non-empty ``out_dir`` is refused unless ``overwrite``, which replaces predict's own files only,
+    and only once the new prediction is complete (:mod:`gpa_adapt.inference.prediction_folder`).
 
     ``optimize`` / ``loop_closure`` as in :func:`predict_trajectory`; with either, ``trajectory.png``
     (top-down view, against GT when the sequence has it) is written too, and with loop closure
@@ -233,20 +206,76 @@ def run_prediction(
     if save_depth not in ("png", "npy", None):
         raise ConfigError(f"save_depth must be 'png', 'npy' or None, got {save_depth!r}")
     overlap = _check_geometry(window, overlap)
-    out_dir = Path(out_dir)
-    _prepare_out_dir(out_dir, overwrite)
-    if save_depth:
-        (out_dir / "depth").mkdir()
-    if save_conf:
-        (out_dir / "conf").mkdir()
-    ply = PlyWriter(out_dir / "points.ply", pixel_stride=ply_stride) if save_ply else None
+    folder = PredictionFolder(out_dir, overwrite)
+    with folder:
+        result = _predict_into(
+            folder,
+            model,
+            sequence,
+            window,
+            overlap,
+            align,
+            resize,
+            save_depth=save_depth,
+            save_conf=save_conf,
+            save_ply=save_ply,
+            progress=progress,
+            max_frames=max_frames,
+            ply_stride=ply_stride,
+            optimize=optimize,
+            loop_closure=loop_closure,
+        )
+        meta = {
+            "frames": len(result),
+            "window": window,
+            "overlap": overlap,
+            "align": align,
+            "resize": resize if resize is None or isinstance(resize, str) else list(resize),
+            "window_scales": result.scales.tolist(),
+            "optimize": bool(optimize or result.loops is not None),
+            "loop_closure": result.loops is not None,
+            "loops_accepted": None if result.loops is None else sum(r.accepted for r in result.loops),
+            "depth": save_depth,
+            "depth_unit": {"png": "millimetres (uint16)", "npy": "metres (float32)", None: None}[save_depth],
+        }
+        if result.loops is not None:
+            write_loops(folder.path("loops.txt"), result.loops)
+        if meta["optimize"]:
+            _plot_topdown(folder.path("trajectory.png"), result)
+        meta["files"] = sorted([*folder.staged(), MANIFEST])
+        atomic_write_text(folder.path(MANIFEST), json.dumps(meta, indent=2) + "\n")
+        folder.commit()
+    return Path(out_dir)
+
+
+def _predict_into(
+    folder: PredictionFolder,
+    model: Any,
+    sequence: Any,
+    window: int,
+    overlap: int,
+    align: str,
+    resize: Any,
+    *,
+    save_depth: str | None,
+    save_conf: bool,
+    save_ply: bool,
+    progress: bool,
+    max_frames: int | None,
+    ply_stride: int,
+    optimize: bool,
+    loop_closure: bool | LoopClosure,
+) -> TrajectoryPrediction:
+    """The prediction with its per-frame files (depth, confidence, point cloud) and trajectories
+    written into the staging folder of ``folder``."""
+    ply = PlyWriter(folder.path("points.ply"), pixel_stride=ply_stride) if save_ply else None
 
     def sink(frame: ChainedFrame, image: torch.Tensor) -> None:
         name = f"{frame.frame_id:06d}"
         if save_depth:
-            write_depth(out_dir / "depth" / name, frame.depth.float().numpy(), save_depth)
+            write_depth(folder.path(f"depth/{name}"), frame.depth.float().numpy(), save_depth)
         if save_conf and frame.conf is not None:
-            np.save(out_dir / "conf" / f"{name}.npy", frame.conf.float().numpy(), allow_pickle=False)
+            write_array(folder.path(f"conf/{name}.npy"), frame.conf.float().numpy())
         if ply is not None:
             ply.add(frame, image if image.shape[-2:] == frame.depth.shape[-2:] else None)
 
@@ -269,28 +298,10 @@ def run_prediction(
     finally:
         if ply is not None:
             ply.__exit__()
-    write_kitti(out_dir / "poses.txt", result.poses)
-    write_tum(out_dir / "poses_tum.txt", result.timestamps, result.poses)
-    (out_dir / "frame_ids.txt").write_text("".join(f"{i}\n" for i in result.frame_ids.tolist()))
-    meta = {
-        "frames": len(result),
-        "window": window,
-        "overlap": overlap,
-        "align": align,
-        "resize": resize if resize is None or isinstance(resize, str) else list(resize),
-        "window_scales": result.scales.tolist(),
-        "optimize": bool(optimize or result.loops is not None),
-        "loop_closure": result.loops is not None,
-        "loops_accepted": None if result.loops is None else sum(r.accepted for r in result.loops),
-        "depth": save_depth,
-        "depth_unit": {"png": "millimetres (uint16)", "npy": "metres (float32)", None: None}[save_depth],
-    }
-    (out_dir / "prediction.json").write_text(json.dumps(meta, indent=2) + "\n")
-    if result.loops is not None:
-        write_loops(out_dir / "loops.txt", result.loops)
-    if meta["optimize"]:
-        _plot_topdown(out_dir / "trajectory.png", result)
-    return out_dir
+    write_kitti(folder.path("poses.txt"), result.poses)
+    write_tum(folder.path("poses_tum.txt"), result.timestamps, result.poses)
+    atomic_write_text(folder.path("frame_ids.txt"), "".join(f"{i}\n" for i in result.frame_ids.tolist()))
+    return result
 
 
 def _plot_topdown(path: Path, result: TrajectoryPrediction) -> None:

@@ -23,6 +23,7 @@ import numpy as np
 import torch
 
 from gpa_adapt.errors import DataError
+from gpa_adapt.files import atomic_write_text, write_image
 
 __all__ = ["read_kitti", "write_kitti"]
 
@@ -51,23 +52,23 @@ def write_kitti(seq: Any, root: str | Path, name: str = "00") -> Path:
     P1[0, 3] = -K[0, 0] * _BASELINE
     tr = np.eye(4)[:3]
     calib = [f"P0: {_row(P0)}", f"P1: {_row(P1)}", f"P2: {_row(P0)}", f"P3: {_row(P1)}", f"Tr: {_row(tr)}"]
-    (folder / "calib.txt").write_text("\n".join(calib) + "\n")
+    atomic_write_text(folder / "calib.txt", "\n".join(calib) + "\n")
     times = np.asarray(torch.as_tensor(seq.timestamps, dtype=torch.float64))
-    (folder / "times.txt").write_text("".join(f"{t:.6e}\n" for t in times))
+    atomic_write_text(folder / "times.txt", "".join(f"{t:.6e}\n" for t in times))
     poses = seq.gt_poses
     if poses is not None:
         rows = np.asarray(torch.as_tensor(poses, dtype=torch.float64))[:, :3, :]
-        (root / "poses" / f"{name}.txt").write_text("".join(_row(p) + "\n" for p in rows))
+        atomic_write_text(root / "poses" / f"{name}.txt", "".join(_row(p) + "\n" for p in rows))
     depth = getattr(seq, "depth", None)
     if depth is not None:
         (folder / "depth").mkdir(exist_ok=True)
     for i in range(len(seq)):
         rgb = (seq.frame(i).clamp(0, 1).permute(1, 2, 0).numpy() * 255.0).round().astype(np.uint8)
-        cv2.imwrite(str(folder / "image_2" / f"{i:06d}.png"), cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR))
+        write_image(folder / "image_2" / f"{i:06d}.png", cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR))
         if depth is not None:
             millimetres = np.round(np.asarray(depth[i], dtype=np.float64) * 1000.0)
             millimetres[(millimetres > _MAX_DEPTH_MM) | (millimetres < 0)] = 0
-            cv2.imwrite(str(folder / "depth" / f"{i:06d}.png"), millimetres.astype(np.uint16))
+            write_image(folder / "depth" / f"{i:06d}.png", millimetres.astype(np.uint16))
     return folder
 
 
