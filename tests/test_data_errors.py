@@ -21,32 +21,34 @@ def test_missing_and_empty_folders(tmp_path):
         open_sequence(tmp_path / "empty", layout="folder")
 
 
-def test_corrupt_image_is_named_at_open_and_truncated_one_at_read(tmp_path):
+def test_corrupt_and_truncated_images_are_named_at_open(tmp_path):
     write_folder(tmp_path, count=6)
     (tmp_path / "frame3.png").write_bytes(b"not an image at all")
-    with pytest.raises(DataError, match=r"frame3\.png has no valid PNG/JPEG header"):
+    with pytest.raises(DataError, match=r"frame3\.png \(frame 3\) has no valid PNG/JPEG header"):
         open_sequence(tmp_path)
     write_image(tmp_path / "frame3.png", textures(1)[0])
     data = (tmp_path / "frame4.png").read_bytes()
     (tmp_path / "frame4.png").write_bytes(data[: len(data) // 2])  # header intact, pixels cut
-    seq = open_sequence(tmp_path)
-    with pytest.raises(DataError, match=r"cannot decode image .*frame4\.png"):
+    with pytest.raises(DataError, match=r"cannot decode image .*frame4\.png \(frame 4\)"):
+        open_sequence(tmp_path)
+    seq = open_sequence(tmp_path, check="lazy")
+    with pytest.raises(DataError, match=r"cannot decode image .*frame4\.png \(frame 4\)"):
         seq.frame(4)
     with pytest.raises(DataError, match=r"frame4\.png"):
         open_sequence(tmp_path, check="full")
     (tmp_path / "frame0.png").write_bytes(b"")
-    with pytest.raises(DataError, match=r"frame0\.png: the file is empty, corrupt"):
+    with pytest.raises(DataError, match=r"frame0\.png \(frame 0\) is empty \(0 bytes\)"):
         open_sequence(tmp_path)
 
 
 def test_frames_of_different_sizes(tmp_path):
     write_folder(tmp_path, count=5)
     write_image(tmp_path / "frame2.png", textures(1, size=(24, 40))[0])
-    with pytest.raises(DataError, match=r"frame2\.png is 40x24 \(WxH\) but frame0\.png is 32x24"):
+    with pytest.raises(DataError, match=r"frame2\.png \(frame 2\) is 40x24 \(WxH\) but frame0\.png is 32x24"):
         open_sequence(tmp_path)
     lazy = open_sequence(tmp_path, check="lazy")
     lazy.frame(1)
-    with pytest.raises(DataError, match=r"frame2\.png is 40x24 \(WxH\) but the sequence's frames are 32x24"):
+    with pytest.raises(DataError, match=r"frame2\.png \(frame 2\) is 40x24 \(WxH\) but the sequence's frames are 32x24"):
         lazy.frame(2)
     with pytest.raises(ConfigError, match="check must be one of"):
         open_sequence(tmp_path, check="sometimes")

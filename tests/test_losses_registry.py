@@ -124,7 +124,9 @@ def test_custom_terms_work_end_to_end(scratch_registry) -> None:
     assert out.parts["depth_prior"].item() == pytest.approx(1.0)
     assert out.parts["warp_l2"].item() > 0
     assert out.total.item() > base.total.item() + 3.0 - 1e-6
-    with pytest.raises(ConfigError, match="invalid options"):
+    with pytest.raises(
+        ConfigError, match=r"unknown recipe key loss\.terms\.warp_l2\.sclae; did you mean 'scale'"
+    ):
         GPALoss.from_config({"terms": {"warp_l2": {"weight": 1.0, "sclae": 2.0}}})
 
     @register_loss_term("bad_shape", kind="pixel")
@@ -197,8 +199,14 @@ def test_default_objective_and_config_forms() -> None:
 @pytest.mark.parametrize(
     ("cfg", "match"),
     [
-        ({"term": {}}, "unknown keys"),
-        ({"sampling": {"anchor_count": 3}}, "sampling: unknown keys"),
+        ({"term": {}}, r"unknown recipe key loss\.term; did you mean 'terms'"),
+        ({"sampling": {"anchor_count": 3}}, r"unknown recipe key loss\.sampling\.anchor_count"),
+        (
+            {"terms": {"photo": {"weight": -0.5}}},
+            r"loss\.terms\.photo\.weight=-0\.5: expected a finite number >= 0",
+        ),
+        ({"terms": {"geo": {"weight": float("nan")}}}, r"loss\.terms\.geo\.weight=nan"),
+        ({"terms": {"smooth": {"weigth": 1.0}}}, r"loss\.terms\.smooth\.weigth; .*takes no options"),
         ({"aggregation": {"mode": "median"}}, "aggregation.mode"),
         ({"terms": {"photo": {"ssim_weight": 2.0}}}, "ssim_weight"),
         ({"terms": {"geo": {"weight": "heavy"}}}, "geo.weight"),

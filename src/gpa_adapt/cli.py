@@ -7,7 +7,9 @@
 :func:`gpa_adapt.baselines.evaluate_baseline`); ``export`` -> :func:`gpa_adapt.adapt.load_module`
 + ``export``; ``plan`` -> :mod:`gpa_adapt.plan`; ``synth`` -> :func:`gpa_adapt.synth.render_sequence`.
 Usage errors exit with status 2 (argparse); bad input (:class:`~gpa_adapt.errors.GPAError`) also exits
-with 2 after a one-line message, without a traceback.
+with 2 after a one-line message, without a traceback; a write that fails for lack of space or a
+file-size limit (:class:`~gpa_adapt.errors.OutputError`) with 1; a command stopped by SIGTERM with
+128 + 15 = 143 after saying what it left (``fit``: the checkpoint ``--resume`` continues from).
 """
 
 from __future__ import annotations
@@ -21,7 +23,7 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
-from gpa_adapt.errors import ConfigError, GPAError
+from gpa_adapt.errors import ConfigError, GPAError, Interrupted, OutputError
 
 __all__ = ["build_parser", "main"]
 
@@ -345,13 +347,19 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv: Sequence[str] | None = None) -> int:
     """Entry point of the ``gpa-adapt`` console script; returns the exit status."""
+    from gpa_adapt.interrupts import raise_on_sigterm
+
     args = build_parser().parse_args(argv)
     try:
-        return int(args.handler(args) or 0)
+        with raise_on_sigterm():
+            return int(args.handler(args) or 0)
     except GPAError as err:
         message = " ".join(str(err).split())
         print(f"gpa-adapt {args.command}: error: {message}", file=sys.stderr)
-        return 2
+        return 1 if isinstance(err, OutputError) else 2
+    except Interrupted as stop:
+        print(f"gpa-adapt {args.command}: {' '.join(str(stop).split())}", file=sys.stderr)
+        return 128 + stop.signum
 
 
 if __name__ == "__main__":

@@ -2,12 +2,12 @@
 
 Every error names the file, key or value at fault and what was expected. The input errors are
 ``ValueError`` subclasses so that generic callers can catch them without importing gpa-adapt;
-:class:`RunInterrupted` is not an error of the input and is no ``GPAError``.
+:class:`Interrupted` (a signal) is no error of the input and no ``GPAError``.
 """
 
 from __future__ import annotations
 
-__all__ = ["CheckpointError", "ConfigError", "DataError", "GPAError", "OutputError", "RunInterrupted"]
+__all__ = ["CheckpointError", "ConfigError", "DataError", "GPAError", "Interrupted", "OutputError"]
 
 
 class GPAError(ValueError):
@@ -34,14 +34,17 @@ class OutputError(GPAError):
     """
 
 
-class RunInterrupted(Exception):  # noqa: N818 - it is an event, not a programming error
-    """A run stopped early on a signal (SIGTERM) at a step boundary, with a checkpoint to resume from.
+class Interrupted(BaseException):
+    """A command stopped on a signal (SIGTERM): what it wrote is complete, what it was writing is gone.
 
-    ``signum`` is the signal; ``checkpoint`` the file ``fit --resume`` continues from (None when the
-    run stopped before training began); ``step`` the global step reached.
+    A ``BaseException`` like ``KeyboardInterrupt``, so that ``except Exception`` does not swallow it.
+    ``signum`` is the signal; a ``fit`` stopped at a step boundary also gives ``checkpoint``, the file
+    ``fit --resume`` continues from, and ``step``, the global step reached.
     """
 
-    def __init__(self, message: str, *, signum: int, checkpoint: str | None = None, step: int = 0) -> None:
+    def __init__(
+        self, message: str, *, signum: int, checkpoint: str | None = None, step: int | None = None
+    ) -> None:
         super().__init__(message)
         self.signum = signum
         self.checkpoint = checkpoint

@@ -5,9 +5,10 @@ file first and then in the packaged ``gpa_adapt/recipes`` folder; parents are me
 the file itself, then command-line overrides (``trainer.max_steps=200``). Every section is a typed
 dataclass, so keys and value types are checked when the recipe is loaded, before anything is written:
 an unknown key is a :class:`~gpa_adapt.errors.ConfigError` that names it and the closest valid key, a
-value of the wrong type (``trainer.max_steps=abc``) names the key and the type expected. The
-``trainer`` section also takes any other ``lightning.Trainer`` argument (checked against its
-signature), ``loss`` is checked by :class:`gpa_adapt.losses.GPALoss`.
+value of the wrong type (``trainer.max_steps=abc``) names the key and the type expected, and the
+whole resolved recipe is then checked once by :func:`gpa_adapt.recipe_checks.check_recipe` (ranges,
+names, contradicting settings; ``loss`` through :class:`gpa_adapt.losses.GPALoss`). The ``trainer``
+section also takes any other ``lightning.Trainer`` argument (checked against its signature).
 """
 
 from __future__ import annotations
@@ -26,6 +27,7 @@ from omegaconf import DictConfig, ListConfig, OmegaConf
 from omegaconf.errors import OmegaConfBaseException
 
 from gpa_adapt.errors import ConfigError
+from gpa_adapt.recipe_checks import check_recipe
 from gpa_adapt.recipe_schema import (
     INIT_MODES,
     BackboneSection,
@@ -202,44 +204,6 @@ def _normalise(plain: dict[str, Any]) -> None:
             data["window"] = data.pop("size")
 
 
-def _check_components(recipe: Recipe) -> None:
-    """Checks that import the configured components: the loss terms and the baseline names."""
-    if recipe.loss:
-        from gpa_adapt.losses import GPALoss
-
-        GPALoss.from_config(dict(recipe.loss))
-
-
-def _check_values(recipe: Recipe) -> None:
-    if recipe.backbone.init not in INIT_MODES:
-        raise ConfigError(
-            f"recipe key backbone.init={recipe.backbone.init!r} is not one of {sorted(INIT_MODES)}"
-            f"{_suggest(recipe.backbone.init, INIT_MODES).replace('valid keys', 'valid values')}"
-        )
-    if recipe.heads.mode not in ("gpa", "vggt"):
-        raise ConfigError(f"recipe key heads.mode={recipe.heads.mode!r}; expected 'gpa' or 'vggt'")
-    if recipe.data.window < 2:
-        raise ConfigError(f"recipe key data.window={recipe.data.window}: a window needs at least 2 frames")
-    if recipe.trainer.checkpoint_every_n_steps < 0:
-        raise ConfigError(
-            f"recipe key trainer.checkpoint_every_n_steps={recipe.trainer.checkpoint_every_n_steps}:"
-            " expected 0 (only last.ckpt) or a positive number of steps"
-        )
-    if recipe.threads is not None and recipe.threads < 1:
-        raise ConfigError(f"recipe key threads={recipe.threads}: expected a positive number of CPU threads")
-    if recipe.optim.fresh_warmup_steps < 0 or recipe.optim.fresh_lr_scale <= 0:
-        raise ConfigError(
-            f"recipe keys optim.fresh_warmup_steps={recipe.optim.fresh_warmup_steps} and "
-            f"optim.fresh_lr_scale={recipe.optim.fresh_lr_scale}: expected steps >= 0 and a scale > 0"
-        )
-    if not 0 < recipe.heads.min_depth < recipe.heads.max_depth:
-        raise ConfigError(
-            f"recipe keys heads.min_depth={recipe.heads.min_depth} and "
-            f"heads.max_depth={recipe.heads.max_depth} "
-            "must satisfy 0 < min_depth < max_depth"
-        )
-
-
 def _to_recipe(cfg: DictConfig, origin: str) -> Recipe:
     try:
         plain = OmegaConf.to_container(cfg, resolve=True)
@@ -299,9 +263,7 @@ def load_recipe(
     extra = OmegaConf.create(dict(overrides)) if isinstance(overrides, dict) else parse_overrides(overrides)
     cfg = OmegaConf.merge(cfg, extra)
     recipe = _to_recipe(cfg if isinstance(cfg, DictConfig) else OmegaConf.create({}), origin)
-    _check_values(recipe)
-    if check_components:
-        _check_components(recipe)
+    check_recipe(recipe, components=check_components)
     return recipe
 
 

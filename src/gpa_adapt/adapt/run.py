@@ -8,20 +8,26 @@ the run folder is touched: a bad recipe, a missing sequence or an existing run f
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
+import signal
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
 import torch
+from lightning.pytorch.utilities.exceptions import SIGTERMException
 
+from gpa_adapt.adapt.checkpointing import CheckpointOnSigterm
 from gpa_adapt.adapt.evaluate import evaluate_baselines, evaluate_model
 from gpa_adapt.adapt.module import GPAModule
 from gpa_adapt.adapt.network import load_network
+from gpa_adapt.adapt.run_folder import RunFolderLock
 from gpa_adapt.data import FrameSequence, open_sequence
-from gpa_adapt.errors import ConfigError
+from gpa_adapt.errors import ConfigError, Interrupted
 from gpa_adapt.files import atomic_write_text
+from gpa_adapt.interrupts import lightning_stops_on_sigterm
 from gpa_adapt.recipe import Recipe, load_recipe, recipe_to_dict, recipe_to_yaml
 
 __all__ = ["SequenceCache", "build_datamodule", "build_trainer", "fit", "is_rank_zero", "validate"]
@@ -89,10 +95,14 @@ def _next_log_version(run_dir: Path) -> str:
 def build_trainer(
     recipe: Recipe, run_dir: Path, *, tensorboard: bool = False, callbacks: list | None = None
 ) -> Any:
-    """A ``lightning.Trainer`` for ``recipe``: CSV logs, ``last.ckpt`` (+ every N steps), LR monitor."""
+    """A ``lightning.Trainer`` for ``recipe``: CSV logs, ``last.ckpt`` (+ every N steps), LR monitor;
+    checkpoints are written atomically (:class:`~gpa_adapt.adapt.checkpointing.AtomicCheckpointIO`)."""
     import lightning as L
     from lightning.pytorch.callbacks import LearningRateMonitor, ModelCheckpoint
     from lightning.pytorch.loggers import CSVLogger
+    from lightning.pytorch.plugins.io import CheckpointIO
+
+    from gpa_adapt.adapt.checkpointing import AtomicCheckpointIO
 
     section = recipe.trainer
     loggers: list[Any] = []
@@ -109,13 +119,20 @@ def build_trainer(
         save_last=True,
         save_top_k=1,
         every_n_train_steps=section.checkpoint_every_n_steps or None,
+        enable_version_counter=False,  # last.ckpt is always the latest, never last-v1.ckpt beside it
     )
     monitors = [LearningRateMonitor(logging_interval="step")] if loggers else []
+    kwargs = section.trainer_kwargs()
+    plugins = kwargs.pop("plugins", None)
+    plugins = list(plugins) if isinstance(plugins, list | tuple) else [plugins] if plugins else []
+    if not any(isinstance(p, CheckpointIO) for p in plugins):
+        plugins.append(AtomicCheckpointIO())
     return L.Trainer(
         default_root_dir=str(run_dir),
         logger=loggers or False,
         callbacks=[checkpoint, *monitors, *(callbacks or [])],
-        **section.trainer_kwargs(),
+        plugins=plugins,
+        **kwargs,
     )
 
 
@@ -185,9 +202,83 @@ def fit(
     data = build_datamodule(recipe, opened)
     data.setup("fit")  # every training sequence opened and checked before the run folder is written
 
+    lock = RunFolderLock(run_dir) if rank_zero else contextlib.nullcontext()
+    with lock:
+        _check_run_dir(run_dir, resume, ckpt_path)  # again, now that no other fit can write there
+        return _fit_in(recipe, run_dir, data, eval_sequences, resume, ckpt_path, tensorboard, say)
+
+
+def _stopped(err: BaseException, run_dir: Path, trainer: Any, trained: bool) -> Interrupted:
+    """The :class:`Interrupted` of a fit stopped by SIGTERM, saying how to continue."""
+    signum = getattr(err, "signum", signal.SIGTERM)
+    name = signal.Signals(signum).name
+    last = run_dir / "checkpoints" / "last.ckpt"
+    if trainer is None:
+        return Interrupted(
+            f"fit stopped by {name} before training; nothing to resume: run the same command again",
+            signum=signum,
+        )
+    step = int(trainer.global_step)
+    where = "after training" if trained else f"at step {step}"
+    if not last.is_file():
+        return Interrupted(f"fit stopped by {name} {where} before any checkpoint was saved", signum=signum)
+    return Interrupted(
+        f"fit stopped by {name} {where}; {last} holds step {step}: continue with the same command and"
+        f" --resume --out {run_dir}",
+        signum=signum,
+        checkpoint=str(last),
+        step=step,
+    )
+
+
+def _fit_in(
+    recipe: Recipe,
+    run_dir: Path,
+    data: Any,
+    eval_sequences: list[FrameSequence],
+    resume: bool,
+    ckpt_path: str | None,
+    tensorboard: bool,
+    say: Callable[[str], None],
+) -> dict[str, Any]:
+    """The body of :func:`fit`, run while the run folder is locked. A SIGTERM during training stops at
+    the end of the running step with ``last.ckpt`` saved; any SIGTERM becomes an :class:`Interrupted`
+    that says how to continue."""
+    import lightning as L
+
+    trainer = None
+    trained = False
+    try:
+        summary, others = _score_before(recipe, run_dir, eval_sequences, resume, say)
+        # the same random state whether or not baselines and "before" ran (they may draw random numbers)
+        L.seed_everything(recipe.seed, workers=True, verbose=False)
+        module = GPAModule.from_backbone(recipe.backbone.source, recipe)
+        last = run_dir / "checkpoints" / "last.ckpt"
+        stop = CheckpointOnSigterm(last)
+        trainer = build_trainer(recipe, run_dir, tensorboard=tensorboard, callbacks=[stop])
+        trainable = sum(p.numel() for p in module.parameters() if p.requires_grad)
+        say(f"trainable parameters: {trainable:,} of {sum(p.numel() for p in module.parameters()):,}")
+        with lightning_stops_on_sigterm():
+            trainer.fit(module, datamodule=data, ckpt_path=str(last) if resume else ckpt_path)
+        trained = True
+        if not trainer.is_global_zero:
+            return summary
+        return _score_after(summary, others, module, trainer, recipe, run_dir, eval_sequences, say)
+    except (Interrupted, SIGTERMException) as err:
+        raise _stopped(err, run_dir, trainer, trained) from None
+
+
+def _score_before(
+    recipe: Recipe,
+    run_dir: Path,
+    eval_sequences: list[FrameSequence],
+    resume: bool,
+    say: Callable[[str], None],
+) -> tuple[dict[str, Any], dict[str, dict[str, torch.Tensor]]]:
+    """``config.yaml``, then the baselines and the unadapted network on ``eval.sequences`` (not on
+    ``resume``); returns the summary so far and the baselines' trajectories for the plots."""
     summary: dict[str, Any] = {"run_dir": str(run_dir), "recipe": recipe_to_dict(recipe)}
-    if rank_zero:
-        run_dir.mkdir(parents=True, exist_ok=True)
+    if is_rank_zero():
         text = recipe_to_yaml(recipe)
         say(text)
         atomic_write_text(run_dir / "config.yaml", text)
@@ -207,18 +298,20 @@ def fit(
                 )
                 say(_metrics_line(tag, summary[tag]))
             del network, baseline
+    return summary, others
 
-    # the same random state whether or not baselines and "before" ran (they may draw random numbers)
-    L.seed_everything(recipe.seed, workers=True, verbose=False)
-    module = GPAModule.from_backbone(recipe.backbone.source, recipe)
-    trainer = build_trainer(recipe, run_dir, tensorboard=tensorboard)
-    trainable = sum(p.numel() for p in module.parameters() if p.requires_grad)
-    say(f"trainable parameters: {trainable:,} of {sum(p.numel() for p in module.parameters()):,}")
-    last = run_dir / "checkpoints" / "last.ckpt"
-    trainer.fit(module, datamodule=data, ckpt_path=str(last) if resume else ckpt_path)
-    if not trainer.is_global_zero:
-        return summary
 
+def _score_after(
+    summary: dict[str, Any],
+    others: dict[str, dict[str, torch.Tensor]],
+    module: GPAModule,
+    trainer: Any,
+    recipe: Recipe,
+    run_dir: Path,
+    eval_sequences: list[FrameSequence],
+    say: Callable[[str], None],
+) -> dict[str, Any]:
+    """Export the adapted network, score it and write ``summary.json`` (rank 0)."""
     adapted = module.export(run_dir / "adapted.safetensors", overwrite=True)
     summary["checkpoint"] = str(adapted)
     summary["global_step"] = int(trainer.global_step)

@@ -86,7 +86,7 @@ class FolderLayout:
         if not files:
             raise DataError(f"image folder {path} contains no {'/'.join(IMAGE_SUFFIXES)} frames")
         where = f"image folder {path}"
-        image_hw = read_rgb(files[0]).shape[:2]
+        image_hw = read_rgb(files[0], frame=0).shape[:2]
         camera = resolve_calibration(
             K, intrinsics, fov_deg, [path, path.parent], image_hw, where, dist, dist_model
         )

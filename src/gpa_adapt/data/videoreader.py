@@ -2,7 +2,11 @@
 
 Opening a video checks that OpenCV can read it and indexes it: the frame count and rate come from the
 container, and the last frame is decoded to confirm the count (when that fails the frames are
-counted by grabbing them all, ``index="scan"`` forces this). The index is cached per file (path,
+counted by grabbing them all, ``index="scan"`` forces this). An empty file, or one OpenCV cannot
+open (an mp4 cut before its index, a codec it lacks), is a DataError naming the file; a truncated
+video that still opens is read up to the last frame before the cut (the frame the file is cut in
+decodes without an error but with made-up pixels, so it is left out), with a warning that names the
+file, the frame count its container declares and the count that is read. The index is cached per file (path,
 size, modification time) so that reopening the same video, e.g. in each data-loader worker, is
 cheap. Frames are decoded on demand: consecutive reads continue the decoder, other reads seek, and
 the most recent frames are kept in a small cache (64 MB by default) because overlapping windows
@@ -17,6 +21,7 @@ frames to an image folder first.
 
 from __future__ import annotations
 
+import logging
 from collections import OrderedDict
 from dataclasses import dataclass
 from pathlib import Path
@@ -26,6 +31,8 @@ import cv2
 import numpy as np
 
 from gpa_adapt.errors import ConfigError, DataError
+
+logger = logging.getLogger(__name__)
 
 __all__ = ["VIDEO_SUFFIXES", "VideoIndex", "VideoReader"]
 
@@ -45,9 +52,14 @@ class VideoIndex:
 
 
 def _open_capture(path: Path) -> cv2.VideoCapture:
+    if path.is_file() and path.stat().st_size == 0:
+        raise DataError(f"video {path} is empty (0 bytes)")
     capture = cv2.VideoCapture(str(path))
     if not capture.isOpened():
-        raise DataError(f"OpenCV cannot open video {path} (missing file, unsupported codec or not a video)")
+        raise DataError(
+            f"OpenCV cannot open video {path} (truncated, an unsupported codec or not a video; "
+            "an mp4 cut short loses the index it needs)"
+        )
     return capture
 
 
@@ -58,7 +70,7 @@ def _build_index(path: Path, mode: str) -> VideoIndex:
         if not ok or first is None:
             raise DataError(f"OpenCV opened video {path} but cannot decode its first frame")
         fps = float(capture.get(cv2.CAP_PROP_FPS))
-        count = int(capture.get(cv2.CAP_PROP_FRAME_COUNT))
+        count = declared = int(capture.get(cv2.CAP_PROP_FRAME_COUNT))
         if mode == "metadata" and count > 1:
             capture.set(cv2.CAP_PROP_POS_FRAMES, count - 1)
             ok, last = capture.read()
@@ -71,8 +83,21 @@ def _build_index(path: Path, mode: str) -> VideoIndex:
                 count += 1
     finally:
         capture.release()
+    if 0 < count < declared:
+        # a cut file: the last frame it still yields is the one the cut went through (a decoder
+        # fills the missing part without an error), so only the frames before it are kept
+        kept = count - 1
+        logger.warning(
+            "video %s: its container declares %d frames but only %d can be read (a truncated file?); "
+            "reading the first %d, without the frame the file is cut in",
+            path,
+            declared,
+            count,
+            kept,
+        )
+        count = kept
     if count < 1:
-        raise DataError(f"video {path} has no decodable frames")
+        raise DataError(f"video {path} has no decodable frames (declared: {declared})")
     return VideoIndex(count=count, fps=fps, height=int(first.shape[0]), width=int(first.shape[1]))
 
 

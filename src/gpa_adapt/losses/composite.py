@@ -23,6 +23,8 @@ from __future__ import annotations
 
 import copy
 import dataclasses
+import difflib
+import math
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from typing import Any
@@ -168,10 +170,20 @@ def _validate_sampling(sampling: Mapping[str, Any]) -> None:
     """Fail at construction, not at the first batch, on bad sampling values."""
     unknown = sorted(set(sampling) - set(_SAMPLING_KEYS))
     if unknown:
-        raise ConfigError(f"loss.sampling: unknown keys {unknown}; allowed {list(_SAMPLING_KEYS)}")
+        close = difflib.get_close_matches(str(unknown[0]), _SAMPLING_KEYS, n=1, cutoff=0.5)
+        hint = f"did you mean {close[0]!r}? " if close else ""
+        raise ConfigError(
+            f"unknown recipe key loss.sampling.{unknown[0]}; {hint}allowed: {', '.join(_SAMPLING_KEYS)}"
+        )
     anchors = sampling.get("anchors") or []
-    frames = max([2, int(sampling.get("num_anchors") or 1), *(int(a) + 1 for a in anchors)])
-    sample_pairs(frames, **sampling)
+    try:
+        frames = max([2, int(sampling.get("num_anchors") or 1), *(int(a) + 1 for a in anchors)])
+        sample_pairs(frames, **sampling)
+    except (TypeError, ValueError) as err:
+        text = str(err)
+        raise ConfigError(
+            f"loss.{text}" if text.startswith("sampling.") else f"loss.sampling: {text}"
+        ) from None
 
 
 class GPALoss(nn.Module):
@@ -241,9 +253,19 @@ class GPALoss(nn.Module):
                 raise ConfigError(f"loss.terms.{name}.weight must be a number, got {weight!r}") from exc
             if not isinstance(enabled, bool):
                 raise ConfigError(f"loss.terms.{name}.enabled must be true or false, got {enabled!r}")
+            if not (math.isfinite(weight) and weight >= 0.0):
+                raise ConfigError(
+                    f"loss.terms.{name}.weight={weight!r}: expected a finite number >= 0 (0 switches the"
+                    " term off); a negative weight would reward the error it measures"
+                )
             if not enabled or weight == 0.0:
                 continue
-            term = build_loss_term(name, spec)
+            try:
+                term = build_loss_term(name, spec)
+            except ConfigError as err:
+                if f"loss.terms.{name}" in str(err):
+                    raise
+                raise ConfigError(f"loss.terms.{name}: {err}") from None
             if term.kind == "aggregation":
                 raise ConfigError(f"loss.terms.{name} is an aggregation; set it under loss.aggregation.name")
             self.terms[name] = term
@@ -281,7 +303,11 @@ class GPALoss(nn.Module):
             raise ConfigError(f"loss config must be a mapping or a list of terms, got {type(cfg).__name__}")
         unknown = sorted(set(cfg) - set(_TOP_LEVEL_KEYS))
         if unknown:
-            raise ConfigError(f"loss: unknown keys {unknown}; allowed {list(_TOP_LEVEL_KEYS)}")
+            close = difflib.get_close_matches(str(unknown[0]), _TOP_LEVEL_KEYS, n=1, cutoff=0.5)
+            hint = f"did you mean {close[0]!r}? " if close else ""
+            raise ConfigError(
+                f"unknown recipe key loss.{unknown[0]}; {hint}allowed: {', '.join(_TOP_LEVEL_KEYS)}"
+            )
         defaults = default_loss_config()
         terms = _plain(cfg.get("terms"))
         if terms is None:

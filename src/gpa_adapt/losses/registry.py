@@ -15,6 +15,7 @@ its module already registered it. Built-in names win over plugins with the same 
 
 from __future__ import annotations
 
+import difflib
 import inspect
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -119,7 +120,10 @@ def get_loss_term(name: str) -> TermEntry:
         return _REGISTRY[name]
     entry_point = _plugin_entry_points().get(name)
     if entry_point is None:
-        raise ConfigError(f"unknown loss term {name!r}; known terms: {', '.join(list_loss_terms())}")
+        known = list_loss_terms()
+        close = difflib.get_close_matches(str(name), known, n=1, cutoff=0.5)
+        hint = f"did you mean {close[0]!r}? " if close else ""
+        raise ConfigError(f"unknown loss term {name!r}; {hint}known terms: {', '.join(known)}")
     try:
         loaded = entry_point.load()
     except Exception as exc:
@@ -159,14 +163,17 @@ class FunctionTerm(nn.Module):
 
 
 def build_loss_term(name: str, options: dict[str, Any] | None = None) -> nn.Module:
-    """Instantiate term ``name`` with ``options``; bad option names raise :class:`ConfigError`."""
+    """Instantiate term ``name`` with ``options``; bad option names raise :class:`ConfigError` naming
+    ``loss.terms.<name>.<option>`` and the nearest option the term takes."""
     entry = get_loss_term(name)
     options = dict(options or {})
+    skip = 0 if entry.is_class else 1  # a function term's first argument is the loss context
+    _check_option_names(name, entry.factory, options, skip)
     if entry.is_class:
         try:
             inspect.signature(entry.factory).bind_partial(**options)
         except TypeError as exc:
-            raise ConfigError(f"loss term {name!r}: invalid options {sorted(options)}: {exc}") from exc
+            raise ConfigError(f"loss.terms.{name}: invalid options {sorted(options)}: {exc}") from None
         term = entry.factory(**options)
         if not isinstance(term, nn.Module):
             term = FunctionTerm(term, entry.kind, {})
@@ -175,5 +182,25 @@ def build_loss_term(name: str, options: dict[str, Any] | None = None) -> nn.Modu
     try:
         inspect.signature(entry.factory).bind(None, **options)
     except TypeError as exc:
-        raise ConfigError(f"loss term {name!r}: invalid options {sorted(options)}: {exc}") from exc
+        raise ConfigError(f"loss.terms.{name}: invalid options {sorted(options)}: {exc}") from None
     return FunctionTerm(entry.factory, entry.kind, options)
+
+
+def _check_option_names(name: str, factory: Any, options: dict[str, Any], skip: int) -> None:
+    """Refuse the first option the term does not take, suggesting the nearest one it does."""
+    if isinstance(factory, type) and factory.__init__ is nn.Module.__init__:
+        accepted: list[str] = []  # a module without its own __init__ takes no options
+    else:
+        params = list(inspect.signature(factory).parameters.values())[skip:]
+        if any(p.kind is p.VAR_KEYWORD for p in params):
+            return
+        accepted = [p.name for p in params if p.kind in (p.KEYWORD_ONLY, p.POSITIONAL_OR_KEYWORD)]
+    unknown = [key for key in options if key not in accepted]
+    if not unknown:
+        return
+    close = difflib.get_close_matches(unknown[0], accepted, n=1, cutoff=0.5)
+    hint = f"did you mean {close[0]!r}? " if close else ""
+    raise ConfigError(
+        f"unknown recipe key loss.terms.{name}.{unknown[0]}; {hint}term {name!r} takes "
+        f"{', '.join(accepted) or 'no options besides weight and enabled'}"
+    )
