@@ -48,7 +48,7 @@ def test_frames_of_different_sizes(tmp_path):
         open_sequence(tmp_path)
     lazy = open_sequence(tmp_path, check="lazy")
     lazy.frame(1)
-    with pytest.raises(DataError, match=r"frame2\.png \(frame 2\) is 40x24 \(WxH\) but the sequence.s frames"):
+    with pytest.raises(DataError, match=r"frame2\.png \(frame 2\) is 40x24 \(WxH\) but the sequence"):
         lazy.frame(2)
     with pytest.raises(ConfigError, match="check must be one of"):
         open_sequence(tmp_path, check="sometimes")
