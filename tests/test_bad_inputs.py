@@ -35,13 +35,6 @@ def one_line_error(err: str, *needles: str) -> None:
         assert needle in err, (needle, err)
 
 
-@pytest.fixture(scope="module")
-def exported(tmp_path_factory) -> Path:
-    out = tmp_path_factory.mktemp("bad") / "run"
-    assert main(["fit", "--recipe", "tiny", "--out", str(out), *FAST]) == 0
-    return out
-
-
 class _Payload:
     """Unpickling this would create a marker file: the refused pickle must never run it."""
 
@@ -200,6 +193,49 @@ def test_bad_ckpt_path_and_corrupt_zip_raise_checkpoint_errors(tmp_path):
         archive.writestr("junk/data.pkl", b"not a pickle")
     with pytest.raises(CheckpointError, match=r"junk\.ckpt"):
         load_module(bad)
+
+
+RECIPES_THAT_CANNOT_WORK = [
+    # (recipe, override, what the one-line error must contain)
+    ("tiny", "loss.terms.photo.weight=-0.5", "loss.terms.photo.weight=-0.5"),
+    ("tiny", "loss.terms.geo.weight=nan", "loss.terms.geo.weight=nan"),
+    (
+        "tiny",
+        "loss.terms.photoo.weight=1",
+        "loss.terms.photoo: unknown loss term 'photoo'; did you mean 'photo'?",
+    ),
+    ("tiny", "loss.terms.photo.ssim_weigth=0.5", "loss.terms.photo.ssim_weigth; did you mean 'ssim_weight'?"),
+    ("tiny", "loss.sampling.num_anchor=2", "loss.sampling.num_anchor; did you mean 'num_anchors'?"),
+    ("tiny", "eval.window=1", "eval.window=1"),
+    (
+        "tiny",
+        "eval.overlap=3",
+        "eval.overlap=3: expected shared frames between windows in [1, eval.window - 1]",
+    ),
+    ("tiny", "eval.resize=[0,56]", "eval.resize=[0, 56]"),
+    ("tiny", "data.resize=[28.5,56]", "data.resize=[28.5, 56]: expected [H, W]: two positive integers"),
+    ("tiny", "data.resize=keep_aspct", "did you mean 'keep_aspect'?"),
+    ("tiny", "eval.align=sim4", "eval.align='sim4'"),
+    ("tiny", "eval.baselines=[opencv_v0]", "eval.baselines[0]='opencv_v0'"),
+    ("tiny", "optim.lr=-1e-4", "optim.lr=-0.0001"),
+    ("kitti", "data.window=2", "data.window=2 and loss.sampling.num_anchors=3 contradict each other"),
+]
+
+
+@pytest.mark.parametrize(("recipe", "override", "needle"), RECIPES_THAT_CANNOT_WORK)
+def test_recipes_that_cannot_work_fail_before_any_run_folder_or_model(
+    recipe, override, needle, tmp_path, capsys, monkeypatch
+):
+    def no_model(*args, **kwargs):
+        raise AssertionError("a model was loaded before the recipe was checked")
+
+    monkeypatch.setattr("gpa_adapt.adapt.run.load_network", no_model)
+    monkeypatch.setattr("gpa_adapt.adapt.run.GPAModule.from_backbone", no_model)
+    out = tmp_path / "run"
+    code, err = run(capsys, "fit", "--recipe", recipe, "--out", str(out), override)
+    assert code == 2
+    one_line_error(err, needle)
+    assert not out.exists()
 
 
 def test_recipe_values_are_checked_with_their_key():

@@ -15,11 +15,13 @@ file-size limit (:class:`~gpa_adapt.errors.OutputError`) with 1; a command stopp
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
+import logging
 import os
 import sys
 import time
-from collections.abc import Sequence
+from collections.abc import Iterator, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -345,13 +347,39 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+class _OneLine(logging.Formatter):
+    """``gpa-adapt COMMAND: warning: ...`` on one line (load reports span several)."""
+
+    def __init__(self, command: str) -> None:
+        super().__init__()
+        self.command = command
+
+    def format(self, record: logging.LogRecord) -> str:
+        message = " ".join(record.getMessage().split())
+        return f"gpa-adapt {self.command}: {record.levelname.lower()}: {message}"
+
+
+@contextlib.contextmanager
+def _warnings_to_stderr(command: str) -> Iterator[None]:
+    """gpa-adapt's log warnings (tolerated checkpoint keys, stale locks, cut videos) go to stderr."""
+    handler = logging.StreamHandler(sys.stderr)
+    handler.setLevel(logging.WARNING)
+    handler.setFormatter(_OneLine(command))
+    package = logging.getLogger("gpa_adapt")
+    package.addHandler(handler)
+    try:
+        yield
+    finally:
+        package.removeHandler(handler)
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     """Entry point of the ``gpa-adapt`` console script; returns the exit status."""
     from gpa_adapt.interrupts import raise_on_sigterm
 
     args = build_parser().parse_args(argv)
     try:
-        with raise_on_sigterm():
+        with raise_on_sigterm(), _warnings_to_stderr(args.command):
             return int(args.handler(args) or 0)
     except GPAError as err:
         message = " ".join(str(err).split())

@@ -55,6 +55,22 @@ def output_error(target: Path, err: OSError, existed: bool) -> OutputError:
     return OutputError(f"cannot write {target}: {_reason(err)}; {kept}")
 
 
+def _write_failure(err: BaseException, tmp: Path) -> OSError | None:
+    """The OSError behind a failed write: out of space or over a limit anywhere in the exception's
+    chain (serialisers such as ``torch.save`` may raise their own error while handling it), or any
+    OSError about the temporary file itself."""
+    seen: BaseException | None = err
+    for _ in range(8):
+        if seen is None:
+            break
+        if isinstance(seen, OSError) and seen.errno in _RESOURCE_ERRNOS:
+            return seen
+        seen = seen.__cause__ or seen.__context__
+    if isinstance(err, OSError) and (err.filename is None or os.fsdecode(err.filename) == str(tmp)):
+        return err
+    return None
+
+
 def _create_temp(target: Path) -> tuple[int, Path]:
     """A new temporary file beside ``target``, created like ``open()`` does (mode 0o666 & ~umask)."""
     flags = os.O_WRONLY | os.O_CREAT | os.O_EXCL | getattr(os, "O_CLOEXEC", 0)
@@ -111,14 +127,11 @@ def atomic_open(path: str | os.PathLike[str], mode: str = "wb", **kwargs: Any) -
             handle.flush()
             os.fsync(handle.fileno())
         os.replace(tmp, target)
-    except OSError as err:
+    except BaseException as err:
         tmp.unlink(missing_ok=True)
-        ours = err.filename is None or os.fsdecode(err.filename) == str(tmp)
-        if err.errno in _RESOURCE_ERRNOS or ours:
-            raise output_error(target, err, existed=existing is not None) from None
-        raise
-    except BaseException:
-        tmp.unlink(missing_ok=True)
+        cause = _write_failure(err, tmp)
+        if cause is not None:
+            raise output_error(target, cause, existed=existing is not None) from None
         raise
     fsync_folder(target.parent)
 

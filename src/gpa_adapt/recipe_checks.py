@@ -164,14 +164,20 @@ def _check_loss(recipe: Recipe) -> None:
     from gpa_adapt.losses import GPALoss
 
     loss = GPALoss.from_config(dict(recipe.loss) if recipe.loss else None)
+    window = recipe.data.window
     try:
-        loss.pairs(recipe.data.window)
+        loss.pairs(window)
     except ConfigError as err:
-        anchors = loss.sampling.get("num_anchors")
+        anchors = loss.sampling.get("anchors")
+        key = (
+            f"loss.sampling.anchors={list(anchors)}"
+            if anchors
+            else f"loss.sampling.num_anchors={loss.sampling.get('num_anchors')}"
+        )
         raise ConfigError(
-            f"recipe keys data.window={recipe.data.window} and loss.sampling (num_anchors={anchors}, "
-            f"anchors={loss.sampling.get('anchors')}) contradict each other: {err}; use fewer anchors "
-            "(loss.sampling.num_anchors) or a longer window"
+            f"recipe keys data.window={window} and {key} contradict each other ({err}): a window of "
+            f"{window} frames has at most {window} anchors, numbered 0 to {window - 1}; use fewer "
+            "anchors or a longer window"
         ) from None
 
 
