@@ -215,15 +215,15 @@ def _stopped(err: BaseException, run_dir: Path, trainer: Any, trained: bool) -> 
     last = run_dir / "checkpoints" / "last.ckpt"
     if trainer is None:
         return Interrupted(
-            f"fit stopped by {name} before training; nothing to resume: run the same command again",
+            f"stopped by {name} before training; nothing to resume: run the same command again",
             signum=signum,
         )
     step = int(trainer.global_step)
     where = "after training" if trained else f"at step {step}"
     if not last.is_file():
-        return Interrupted(f"fit stopped by {name} {where} before any checkpoint was saved", signum=signum)
+        return Interrupted(f"stopped by {name} {where} before any checkpoint was saved", signum=signum)
     return Interrupted(
-        f"fit stopped by {name} {where}; {last} holds step {step}: continue with the same command and"
+        f"stopped by {name} {where}; {last} holds step {step}: continue with the same command and"
         f" --resume --out {run_dir}",
         signum=signum,
         checkpoint=str(last),
