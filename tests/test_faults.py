@@ -157,6 +157,21 @@ def test_export_past_a_file_size_limit_exits_1_and_keeps_the_file(exported, tmp_
     assert target.read_bytes() == before and partials(tmp_path) == []
 
 
+def test_a_full_disk_met_by_another_writer_is_one_line_with_exit_1(capsys, monkeypatch):
+    from gpa_adapt import cli
+
+    def lightning_logger_write(args):
+        try:
+            raise OSError(errno.ENOSPC, "No space left on device", "runs/x/logs/metrics.csv")
+        except OSError as err:
+            raise RuntimeError("logger failed") from err
+
+    monkeypatch.setattr(cli.COMMANDS["list-terms"], "run", lightning_logger_write)
+    code, err = run(capsys, "list-terms")
+    assert code == 1
+    assert err == "gpa-adapt list-terms: error: cannot write runs/x/logs/metrics.csv: No space left on device"
+
+
 # --- fit: SIGTERM, resume, the run-folder lock ---------------------------------------------------
 
 _SIGTERM_AT = {"call": 0, "at": 0}

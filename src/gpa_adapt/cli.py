@@ -25,6 +25,7 @@ from types import ModuleType
 from gpa_adapt.commands import evaluate, export, fit, list_terms, plan, predict, recipes, synth, validate
 from gpa_adapt.commands.common import add_arguments, warnings_to_stderr
 from gpa_adapt.errors import GPAError, Interrupted, OutputError
+from gpa_adapt.files import resource_failure
 from gpa_adapt.interrupts import raise_on_sigterm
 
 __all__ = ["COMMANDS", "build_parser", "main"]
@@ -71,6 +72,13 @@ def main(argv: Sequence[str] | None = None) -> int:
     except Interrupted as stop:
         print(f"gpa-adapt {args.command}: {' '.join(str(stop).split())}", file=sys.stderr)
         return 128 + stop.signum
+    except Exception as err:  # a full disk met by a writer other than gpa-adapt's (Lightning's logs)
+        cause = resource_failure(err)
+        if cause is None:
+            raise
+        where = f" {cause.filename}" if cause.filename else ""
+        print(f"gpa-adapt {args.command}: error: cannot write{where}: {cause.strerror}", file=sys.stderr)
+        return 1
 
 
 if __name__ == "__main__":

@@ -32,6 +32,7 @@ __all__ = [
     "atomic_write_text",
     "fsync_folder",
     "output_error",
+    "resource_failure",
     "write_image",
 ]
 
@@ -55,10 +56,9 @@ def output_error(target: Path, err: OSError, existed: bool) -> OutputError:
     return OutputError(f"cannot write {target}: {_reason(err)}; {kept}")
 
 
-def _write_failure(err: BaseException, tmp: Path) -> OSError | None:
-    """The OSError behind a failed write: out of space or over a limit anywhere in the exception's
-    chain (serialisers such as ``torch.save`` may raise their own error while handling it), or any
-    OSError about the temporary file itself."""
+def resource_failure(err: BaseException) -> OSError | None:
+    """The OSError of running out of space, a quota or a file-size limit anywhere in the chain of
+    ``err`` (serialisers such as ``torch.save`` raise their own error while handling it), else None."""
     seen: BaseException | None = err
     for _ in range(8):
         if seen is None:
@@ -66,6 +66,15 @@ def _write_failure(err: BaseException, tmp: Path) -> OSError | None:
         if isinstance(seen, OSError) and seen.errno in _RESOURCE_ERRNOS:
             return seen
         seen = seen.__cause__ or seen.__context__
+    return None
+
+
+def _write_failure(err: BaseException, tmp: Path) -> OSError | None:
+    """The OSError behind a failed write: :func:`resource_failure`, or any OSError about the
+    temporary file itself."""
+    found = resource_failure(err)
+    if found is not None:
+        return found
     if isinstance(err, OSError) and (err.filename is None or os.fsdecode(err.filename) == str(tmp)):
         return err
     return None
