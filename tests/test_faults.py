@@ -410,7 +410,7 @@ def test_two_concurrent_fits_into_one_folder(tmp_path):
 @pytest.mark.slow
 def test_sigterm_and_sigkill_during_predict_leave_the_earlier_prediction(exported, tmp_path):
     out = tmp_path / "pred"
-    spec = "synth:clear?frames=60&seed=2&size=28x56"
+    spec = "synth:clear?frames=30&seed=2&size=28x56"
     argv = [*CLI, "predict", "--checkpoint", str(exported / "adapted.safetensors"), "--sequence", spec]
     argv += ["--out", str(out), "--window", "3"]
     assert subprocess.run(argv, capture_output=True, timeout=300).returncode == 0

@@ -190,7 +190,7 @@ def fit(
     """
     import lightning as L
 
-    recipe = recipe if isinstance(recipe, Recipe) else load_recipe(recipe)
+    recipe = load_recipe(recipe)  # a Recipe built in Python is checked whole too
     say = say or (lambda line: print(line, flush=True) if is_rank_zero() else None)
     run_dir = Path(run_dir)
     _check_run_dir(run_dir, resume, ckpt_path)
@@ -337,7 +337,7 @@ def validate(
     """The self-supervised objective on the validation windows (the training data when there is no
     ``data.val``) and the metrics of ``eval.sequences`` with the baselines, for ``module`` (default:
     the recipe's backbone as it is). Returns ``{"objective": {...}, "eval": {...}, "baselines": {...}}``."""
-    recipe = recipe if isinstance(recipe, Recipe) else load_recipe(recipe)
+    recipe = load_recipe(recipe)  # a Recipe built in Python is checked whole too
     say = say or (lambda line: print(line, flush=True) if is_rank_zero() else None)
     _set_threads(recipe)
     if module is None:
