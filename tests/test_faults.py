@@ -283,6 +283,15 @@ def test_interrupted_predict_keeps_the_earlier_prediction_and_a_killed_one_is_cl
     assert main(["predict", "--checkpoint", checkpoint, "--sequence", SPEC, "--out", str(fresh)]) == 0
     assert (fresh / "poses.txt").is_file() and partials(fresh) == []
 
+    live = out / f".predict-{os.getppid()}-0badcafe"  # another predict (a live process) writes there
+    live.mkdir()
+    code, err = run(capsys, *argv, "--overwrite")
+    assert code == 2
+    one_line(err, f"is being written by another predict (PID {os.getppid()}")
+    live.rmdir()
+    after = {p.relative_to(out): p.read_bytes() for p in out.rglob("*") if p.is_file()}
+    assert after == before
+
 
 # --- hostile and mismatched checkpoints ----------------------------------------------------------
 
@@ -335,6 +344,22 @@ def test_unknown_keys_and_wrong_shapes_are_reported_by_the_command_line(exported
     )
     assert code == 2
     one_line(err, f"{key}: expected {tuple(state[key].shape)}, found (1, 2, 1, 47)")
+
+
+def test_hostile_recipe_files_are_refused_without_running_or_expanding_anything(tmp_path, capsys):
+    marker = tmp_path / "payload-ran"
+    tagged = tmp_path / "tagged.yaml"
+    tagged.write_text(f'seed: !!python/object/apply:os.system ["touch {marker}"]\n')
+    lines = ['a: &a ["x", "x", "x", "x", "x", "x", "x", "x", "x", "x"]']
+    for name, below in zip("bcdefgh", "abcdefg"):
+        lines.append(f"{name}: &{name} [{', '.join([f'*{below}'] * 10)}]")  # 10**8 strings if expanded
+    bomb = tmp_path / "bomb.yaml"
+    bomb.write_text("\n".join(lines) + "\n")
+    for path in (tagged, bomb):
+        code, err = run(capsys, "fit", "--recipe", str(path), "--out", str(tmp_path / "run"))
+        assert code == 2
+        one_line(err, f"cannot read recipe {path}")
+    assert not marker.exists() and not (tmp_path / "run").exists()
 
 
 # --- the same with real processes and signals (slow) ---------------------------------------------
