@@ -106,6 +106,12 @@ def _check_eval(recipe: Recipe) -> None:
     from gpa_adapt.metrics.align import ALIGN_MODES
 
     _choice("eval.align", section.align, ALIGN_MODES)
+    from gpa_adapt.metrics.depth import DEPTH_CROPS, DEPTH_SCALINGS
+
+    _choice("eval.depth_scaling", section.depth_scaling, DEPTH_SCALINGS)
+    if section.depth_crop is not None:
+        _choice("eval.depth_crop", section.depth_crop, sorted(DEPTH_CROPS), "null or one of")
+    _number("eval.depth_max", section.depth_max, 1e-3, open_low=True)
     if section.baselines:
         from gpa_adapt.baselines import list_baselines
 
