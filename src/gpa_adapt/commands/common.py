@@ -8,8 +8,11 @@ A command module holds ``HELP`` (one line for ``gpa-adapt --help``), ``ARGUMENTS
 from __future__ import annotations
 
 import argparse
+import contextlib
+import logging
 import os
-from collections.abc import Iterable
+import sys
+from collections.abc import Iterable, Iterator
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -23,6 +26,7 @@ __all__ = [
     "recipe_arguments",
     "recipe_from_args",
     "say",
+    "warnings_to_stderr",
 ]
 
 
@@ -100,3 +104,30 @@ def model_from_args(args: argparse.Namespace) -> Any:
         return load_module(args.checkpoint, args.overrides)
     recipe = recipe_from_args(args)
     return GPAModule(recipe, model=load_network(recipe.backbone.source, strict=recipe.backbone.strict))
+
+
+class _OneLine(logging.Formatter):
+    """``gpa-adapt COMMAND: warning: ...`` on one line (load reports span several)."""
+
+    def __init__(self, command: str) -> None:
+        super().__init__()
+        self.command = command
+
+    def format(self, record: logging.LogRecord) -> str:
+        message = " ".join(record.getMessage().split())
+        return f"gpa-adapt {self.command}: {record.levelname.lower()}: {message}"
+
+
+@contextlib.contextmanager
+def warnings_to_stderr(command: str) -> Iterator[None]:
+    """gpa-adapt's log warnings (tolerated checkpoint keys, stale locks, cut videos) go to stderr, one
+    line each, while the block runs."""
+    handler = logging.StreamHandler(sys.stderr)
+    handler.setLevel(logging.WARNING)
+    handler.setFormatter(_OneLine(command))
+    package = logging.getLogger("gpa_adapt")
+    package.addHandler(handler)
+    try:
+        yield
+    finally:
+        package.removeHandler(handler)

@@ -22,6 +22,7 @@ reconstruction with decay, selection, masks and confidence, the scalar terms).
 from __future__ import annotations
 
 import dataclasses
+import math
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from typing import Any
@@ -135,9 +136,19 @@ class GPALoss(nn.Module):
                 raise ConfigError(f"loss.terms.{name}.weight must be a number, got {weight!r}") from exc
             if not isinstance(enabled, bool):
                 raise ConfigError(f"loss.terms.{name}.enabled must be true or false, got {enabled!r}")
+            if not (math.isfinite(weight) and weight >= 0.0):
+                raise ConfigError(
+                    f"loss.terms.{name}.weight={weight!r}: expected a finite number >= 0 (0 switches the"
+                    " term off); a negative weight would reward the error it measures"
+                )
             if not enabled or weight == 0.0:
                 continue
-            term = build_loss_term(name, spec)
+            try:
+                term = build_loss_term(name, spec)
+            except ConfigError as err:
+                if f"loss.terms.{name}" in str(err):
+                    raise
+                raise ConfigError(f"loss.terms.{name}: {err}") from None
             if term.kind == "aggregation":
                 raise ConfigError(f"loss.terms.{name} is an aggregation; set it under loss.aggregation.name")
             self.terms[name] = term

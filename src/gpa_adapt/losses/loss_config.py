@@ -9,6 +9,7 @@ checks and reshapes configuration; nothing computes a loss.
 from __future__ import annotations
 
 import copy
+import difflib
 from collections.abc import Mapping, Sequence
 from typing import Any
 
@@ -137,10 +138,23 @@ def validate_sampling(sampling: Mapping[str, Any]) -> None:
     """Fail at construction, not at the first batch, on bad sampling values."""
     unknown = sorted(set(sampling) - set(SAMPLING_KEYS))
     if unknown:
-        raise ConfigError(f"loss.sampling: unknown keys {unknown}; allowed {list(SAMPLING_KEYS)}")
+        raise _unknown_key(f"loss.sampling.{unknown[0]}", SAMPLING_KEYS)
     anchors = sampling.get("anchors") or []
-    frames = max([2, int(sampling.get("num_anchors") or 1), *(int(a) + 1 for a in anchors)])
-    sample_pairs(frames, **sampling)
+    try:
+        frames = max([2, int(sampling.get("num_anchors") or 1), *(int(a) + 1 for a in anchors)])
+        sample_pairs(frames, **sampling)
+    except (TypeError, ValueError) as err:  # ConfigError is a ValueError
+        text = str(err)
+        raise ConfigError(
+            f"loss.{text}" if text.startswith("sampling.") else f"loss.sampling: {text}"
+        ) from None
+
+
+def _unknown_key(key: str, allowed: Sequence[str]) -> ConfigError:
+    """``unknown recipe key loss.x.y; did you mean 'z'? allowed: ...``"""
+    close = difflib.get_close_matches(key.rsplit(".", 1)[-1], list(allowed), n=1, cutoff=0.5)
+    hint = f"did you mean {close[0]!r}? " if close else ""
+    return ConfigError(f"unknown recipe key {key}; {hint}allowed: {', '.join(allowed)}")
 
 
 def loss_arguments(cfg: Any = None) -> dict[str, Any]:
@@ -154,7 +168,7 @@ def loss_arguments(cfg: Any = None) -> dict[str, Any]:
         raise ConfigError(f"loss config must be a mapping or a list of terms, got {type(cfg).__name__}")
     unknown = sorted(set(cfg) - set(TOP_LEVEL_KEYS))
     if unknown:
-        raise ConfigError(f"loss: unknown keys {unknown}; allowed {list(TOP_LEVEL_KEYS)}")
+        raise _unknown_key(f"loss.{unknown[0]}", TOP_LEVEL_KEYS)
     defaults = default_loss_config()
     terms = plain_config(cfg.get("terms"))
     if terms is None:
