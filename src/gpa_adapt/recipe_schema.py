@@ -133,15 +133,13 @@ class DataSection:
 
     ``train`` / ``val`` / ``predict``: sequence specs (``kitti:/data/07``, ``synth:snow?seed=7``, a
     mapping with ``path``); ``window``: frames per window S; ``resize``: ``[H, W]``, ``keep_aspect``
-    or None; ``seed``: window draws and augmentation (None: the recipe's ``seed``). ``size`` is the
-    deprecated name of ``window``.
+    or None; ``seed``: window draws and augmentation (None: the recipe's ``seed``).
     """
 
     train: Any = field(default_factory=list)
     val: Any = field(default_factory=list)
     predict: Any = field(default_factory=list)
     window: int = 10
-    size: int | None = None
     step: int = 1
     stride: int | None = None
     resize: Any = field(default_factory=lambda: [518, 518])
@@ -204,6 +202,9 @@ class EvalSection:
     """Target sequences with ground truth, evaluated before and after adaptation (``fit``).
 
     ``baselines``: trajectories scored next to the network's (``constant_velocity``, ``opencv_vo``).
+    Sequences with ground-truth depth are also scored for depth
+    (:func:`gpa_adapt.metrics.depth_errors`): ``depth_scaling`` (``median`` per frame, ``sequence``,
+    ``none``), ``depth_crop`` (None, ``garg``, ``eigen``), ``depth_max`` (metres; ``depth_min`` 1e-3).
     """
 
     sequences: list[str] = field(default_factory=list)
@@ -214,6 +215,9 @@ class EvalSection:
     before: bool = True
     plot: bool = True
     baselines: list[str] = field(default_factory=lambda: ["constant_velocity", "opencv_vo"])
+    depth_scaling: str = "median"
+    depth_crop: str | None = None
+    depth_max: float = 80.0
 
 
 @dataclass
