@@ -55,7 +55,8 @@ FRAMES = 60
 
 @dataclass
 class Target:
-    """A rendered target: ``images (N, 3, H, W)``, ``depth (N, H, W)`` (0 = sky), ``poses (N, 4, 4)``, ``K``."""
+    """A rendered target: ``images (N, 3, H, W)``, ``depth (N, H, W)`` (0 = sky), ``poses (N, 4, 4)``,
+    ``K (3, 3)``."""
 
     images: torch.Tensor
     depth: torch.Tensor
@@ -185,10 +186,10 @@ def main(argv: list[str] | None = None) -> int:
     base = GPAModule.from_backbone(args.checkpoint, args.recipe, **overrides)
     steps = args.steps or int(base.recipe.trainer.max_steps)
     window = int(base.recipe.eval.window)
-    print(f"recipe {args.recipe} {' '.join(args.overrides)}; {steps} steps; per-window scores, window {window}")
+    print(f"recipe {args.recipe} {' '.join(args.overrides)}; {steps} steps; window {window}")
     print(
-        f"{'target':<26}{'part':<28}{'centre ratio':>13}{'->':>3}{'':>6}{'rot ratio':>11}{'->':>3}{'':>6}"
-        f"{'AbsRel':>8}{'->':>3}{'':>7}{'loss first->last 10':>22}"
+        f"{'target':<26}{'part':<28}{'centre ratio':>13}{'->':>3}{'':>6}{'rot ratio':>11}{'->':>3}"
+        f"{'':>6}{'AbsRel':>8}{'->':>3}{'':>7}{'loss first->last 10':>22}"
     )
     rows = []
     for name in args.targets:
@@ -201,7 +202,8 @@ def main(argv: list[str] | None = None) -> int:
             first, last = statistics.mean(curve[:10]), statistics.mean(curve[-10:])
             print(
                 f"{name:<26}{part + ' ' + PARTS[part]:<28}{before['centre_ratio']:>13.2f}{'->':>3}"
-                f"{after['centre_ratio']:>6.2f}{before['rot_ratio']:>11.2f}{'->':>3}{after['rot_ratio']:>6.2f}"
+                f"{after['centre_ratio']:>6.2f}{before['rot_ratio']:>11.2f}{'->':>3}"
+                f"{after['rot_ratio']:>6.2f}"
                 f"{before['abs_rel']:>8.3f}{'->':>3}{after['abs_rel']:>7.3f}{first:>12.4f}->{last:.4f}",
                 flush=True,
             )

@@ -58,7 +58,15 @@ import torch
 from gpa_adapt.backbone import VGGTConfig, build_vggt, extri_intri_to_pose_encoding
 from gpa_adapt.backbone.loading import save_backbone
 from gpa_adapt.backbone.pose_encoding import pose_encoding_to_extri_intri
-from gpa_adapt.geometry import backproject, rotation_angle, se3_inverse, so3_exp, w2c_to_window_poses
+from gpa_adapt.geometry import (
+    backproject,
+    pixel_grid,
+    project,
+    rotation_angle,
+    se3_inverse,
+    so3_exp,
+    w2c_to_window_poses,
+)
 from gpa_adapt.geometry.sim3 import umeyama
 from gpa_adapt.synth import render_sequence, rotated_views
 
@@ -98,6 +106,8 @@ class Settings:
     translation_weight: float = 1.0
     path_weight: float = 0.0
     point_weight: float = 0.0
+    flow_weight: float = 0.0
+    flow_warmup: int = 0
     min_window: int = 3
     max_window: int = 6
     max_step: int = 3
@@ -171,11 +181,17 @@ def _jitter_rotations(frames: int, generator: torch.Generator) -> torch.Tensor:
 
 
 def window_targets(
-    frames: torch.Tensor, depth: torch.Tensor, poses: torch.Tensor, K: torch.Tensor, with_points: bool
+    frames: torch.Tensor,
+    depth: torch.Tensor,
+    poses: torch.Tensor,
+    K: torch.Tensor,
+    with_points: bool,
+    patch: int = 0,
 ) -> dict[str, torch.Tensor]:
     """VGGT-normalised ground truth of one window: poses relative to frame 0, translations and depth
     divided by the mean valid depth. ``pose_enc (S, 9)``, ``depth (S, H, W)`` (0 = invalid), with
-    ``with_points`` ``points (S, H, W, 3)`` in frame 0's camera and ``point_valid (S, H, W)``."""
+    ``with_points`` ``points (S, H, W, 3)`` in frame 0's camera and ``point_valid (S, H, W)``, and
+    with a ``patch`` size also :func:`patch_flow`'s ``flow`` and ``flow_valid``."""
     window = len(frames)
     poses = se3_inverse(poses[:1].double()) @ poses.double()
     depth = depth.double()
@@ -191,9 +207,39 @@ def window_targets(
     if with_points:
         camera_points = backproject(depth / scale, K.double())
         rotated = torch.einsum("sij,shwj->shwi", poses[:, :3, :3], camera_points)
-        out["points"] = (rotated + poses[:, None, None, :3, 3]).float()
+        frame0 = rotated + poses[:, None, None, :3, 3]
+        out["points"] = frame0.float()
         out["point_valid"] = valid & (depth < POINT_MAX_DEPTH)
+        if patch:
+            out["flow"], out["flow_valid"] = patch_flow(frame0, valid, K.double(), patch)
     return out
+
+
+def patch_flow(
+    frame0_points: torch.Tensor, valid: torch.Tensor, K: torch.Tensor, patch: int
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """Where each patch of each frame lands in frame 0, in patches: ``(S, h, w, 2)`` mean
+    displacement ``(du, dv) / patch`` of the patch's pixels and ``(S, h, w)`` validity (at least
+    half of its pixels have depth and land inside frame 0's image, in front of its camera).
+
+    A dense cross-frame target (the tracks VGGT is also trained on) that costs one linear layer
+    on the aggregator's patch tokens.
+    """
+    height, width = valid.shape[-2:]
+    uv, z = project(frame0_points, K)
+    pixels = pixel_grid(height, width, dtype=uv.dtype)
+    inside = (
+        (uv[..., 0] > -0.5) & (uv[..., 0] < width - 0.5) & (uv[..., 1] > -0.5) & (uv[..., 1] < height - 0.5)
+    )
+    ok = (valid & (z > 1e-6) & inside).to(uv.dtype)
+    moved = (uv - pixels) * ok[..., None]
+
+    def pooled(x: torch.Tensor) -> torch.Tensor:
+        return torch.nn.functional.avg_pool2d(x, patch)
+
+    count = pooled(ok[:, None])[:, 0]
+    mean = pooled(moved.permute(0, 3, 1, 2)).permute(0, 2, 3, 1) / count.clamp_min(1e-6)[..., None]
+    return (mean / patch).float(), count >= 0.5
 
 
 def sample_batch(
@@ -204,6 +250,7 @@ def sample_batch(
     max_step: int = 3,
     rotation_jitter: float = 0.0,
     with_points: bool = False,
+    patch: int = 0,
 ) -> dict[str, torch.Tensor]:
     """Random windows (frame step 1 to ``max_step``) with VGGT-normalised ground truth.
 
@@ -211,7 +258,8 @@ def sample_batch(
     windows is seen through turned cameras, the rest through the plain centre crop.
 
     Returns ``images (B, S, 3, H, W)``, ``pose_enc (B, S, 9)``, ``depth (B, S, H, W)`` (0 = invalid)
-    and, ``with_points``, ``points (B, S, H, W, 3)`` and ``point_valid (B, S, H, W)``.
+    and, ``with_points``, ``points (B, S, H, W, 3)`` and ``point_valid (B, S, H, W)`` (with a
+    ``patch`` size also ``flow (B, S, h, w, 2)`` and ``flow_valid``).
     """
     items = []
     for _ in range(batch):
@@ -224,7 +272,7 @@ def sample_batch(
             turned = float(torch.rand(1, generator=generator)) < rotation_jitter
             turns = _jitter_rotations(window, generator) if turned else torch.eye(3).expand(window, 3, 3)
             frames, depth, poses, K = rotated_views(frames, depth.float(), poses, K, turns, SIZE)
-        items.append(window_targets(frames, depth, poses, K, with_points))
+        items.append(window_targets(frames, depth, poses, K, with_points, patch))
     return {key: torch.stack([item[key] for item in items]) for key in items[0]}
 
 
@@ -243,15 +291,55 @@ def encoding_poses(pose_enc: torch.Tensor) -> torch.Tensor:
     return w2c_to_window_poses(torch.cat([extrinsics, row], dim=-2))
 
 
-def confident_error(error: torch.Tensor, conf: torch.Tensor, valid: torch.Tensor, alpha: float) -> torch.Tensor:
+def confident_error(
+    error: torch.Tensor, conf: torch.Tensor, valid: torch.Tensor, alpha: float
+) -> torch.Tensor:
     """VGGT's aleatoric form ``mean_valid(C·e - alpha·log C)``."""
     return (conf * error - alpha * torch.log(conf))[valid].mean()
 
 
+class FlowProbe(torch.nn.Module):
+    """A linear layer on the last aggregator layer's patch tokens predicting :func:`patch_flow`.
+
+    It reads the tokens through a forward hook on ``model.aggregator`` (no second pass) and is not
+    part of the packaged network.
+    """
+
+    def __init__(self, model: torch.nn.Module) -> None:
+        super().__init__()
+        self.linear = torch.nn.Linear(2 * model.config.aggregator.embed_dim, 2)
+        self.patch = model.config.aggregator.patch_size
+        self.tokens: torch.Tensor | None = None
+        self.start = model.aggregator.patch_start_idx
+        model.aggregator.register_forward_hook(self._keep)
+
+    def _keep(self, module, inputs, output) -> None:
+        self.tokens = output[0][-1]
+
+    def forward(self, image_hw: tuple[int, int]) -> torch.Tensor:
+        """``(B, S, h, w, 2)`` predicted displacement to frame 0, in patches."""
+        tokens = self.tokens[:, :, self.start :]
+        batch, frames = tokens.shape[:2]
+        return self.linear(tokens.float()).reshape(batch, frames, image_hw[0] // self.patch, -1, 2)
+
+
+def flow_loss(model: torch.nn.Module, flow_probe: FlowProbe, batch: dict[str, torch.Tensor]):
+    """The warm-up stage (``--flow-warmup``): the aggregator and the flow probe alone learn where
+    each patch lands in frame 0 (no heads run, so a step costs a fraction of a full one)."""
+    model.aggregator(batch["images"], [-1])
+    predicted = flow_probe(tuple(batch["images"].shape[-2:]))
+    flow = (predicted - batch["flow"]).abs().sum(-1)[:, 1:][batch["flow_valid"][:, 1:]].mean()
+    return flow, {"flow": float(flow.detach())}
+
+
 def pretrain_loss(
-    model: torch.nn.Module, batch: dict[str, torch.Tensor], settings: Settings, alpha: float = 0.2
+    model: torch.nn.Module,
+    batch: dict[str, torch.Tensor],
+    settings: Settings,
+    alpha: float = 0.2,
+    flow_probe: FlowProbe | None = None,
 ) -> tuple[torch.Tensor, dict[str, float]]:
-    """The supervised loss of a batch; returns ``(total, {camera, path, depth, point})``."""
+    """The supervised loss of a batch; returns ``(total, {camera, path, depth, point, flow})``."""
     out = model(batch["images"])
     target = batch["pose_enc"]
     slot_weight = torch.ones(target.shape[-1], device=target.device)
@@ -266,7 +354,8 @@ def pretrain_loss(
     if settings.path_weight > 0:
         step = path_lengths(target).float()
         relative = [
-            ((p[:, 1:, :3].float() - target[:, 1:, :3]).abs().sum(-1).mean(1) / step).mean() for p in iterations
+            ((p[:, 1:, :3].float() - target[:, 1:, :3]).abs().sum(-1).mean(1) / step).mean()
+            for p in iterations
         ]
         path = sum(w * r for w, r in zip(weights, relative)) / sum(weights)
         total = total + settings.path_weight * path
@@ -282,6 +371,11 @@ def pretrain_loss(
         point = confident_error(error, out["world_points_conf"].float(), batch["point_valid"], alpha)
         total = total + settings.point_weight * point
         parts["point"] = float(point.detach())
+    if flow_probe is not None and settings.flow_weight > 0:
+        predicted = flow_probe(tuple(batch["images"].shape[-2:]))
+        flow = (predicted - batch["flow"]).abs().sum(-1)[:, 1:][batch["flow_valid"][:, 1:]].mean()
+        total = total + settings.flow_weight * flow
+        parts["flow"] = float(flow.detach())
     return total, parts
 
 
@@ -316,29 +410,48 @@ def constant_velocity_window(length: int) -> torch.Tensor:
 class LearningCurve:
     """Held-out windows (:data:`CURVE_SEEDS`, every 3rd start) and the in-window geometry metrics."""
 
-    def __init__(self, frames: int = 60) -> None:
+    def __init__(self, frames: int = 60, patch: int = 14) -> None:
         self.windows: list[dict[str, torch.Tensor]] = []
         for i, seed in enumerate(CURVE_SEEDS):
             route = ("junctions", "curves")[i % 2]
             seq = render_sequence("clear", frames, size=SIZE, seed=seed, route=route, stops=0)
             for start in range(0, frames - CURVE_WINDOW + 1, 3):
                 idx = torch.arange(start, start + CURVE_WINDOW)
-                item = window_targets(seq.images[idx], seq.depth[idx], seq.gt_poses[idx], seq.K, False)
+                item = window_targets(seq.images[idx], seq.depth[idx], seq.gt_poses[idx], seq.K, True, patch)
+                del item["points"], item["point_valid"]
                 item["truth"] = se3_inverse(seq.gt_poses[idx[:1]].double()) @ seq.gt_poses[idx].double()
                 self.windows.append(item)
         translations = torch.stack([w["pose_enc"][1:, :3] for w in self.windows])
         self.constant = translations.reshape(-1, 3).median(0).values
         self.constant_l1 = float((translations - self.constant).abs().mean())
+        self.zero_flow_l1 = self._flow_l1([torch.zeros_like(w["flow"]) for w in self.windows])
+        flows = torch.stack([w["flow"] for w in self.windows])
+        prior = flows.median(0).values  # per frame of the window and patch: the flow position alone gives
+        self.prior_flow_l1 = self._flow_l1([prior] * len(self.windows))
+
+    def _flow_l1(self, predicted: list[torch.Tensor]) -> float:
+        errors = [
+            (p - w["flow"]).abs().sum(-1)[1:][w["flow_valid"][1:]] for p, w in zip(predicted, self.windows)
+        ]
+        return float(torch.cat(errors).mean())
 
     @torch.no_grad()
-    def measure(self, model: torch.nn.Module, device: str = "cpu") -> dict[str, float]:
-        """``t_l1`` (vs ``t_l1_constant``), ``order_rho``, ``centre_ratio``, ``rotation_ratio``."""
+    def measure(
+        self, model: torch.nn.Module, device: str = "cpu", flow_probe: FlowProbe | None = None
+    ) -> dict[str, float]:
+        """``t_l1`` (vs ``t_l1_constant``), ``order_rho``, ``centre_ratio``, ``rotation_ratio`` and,
+        with the flow probe, ``flow_l1`` (vs ``flow_l1_zero`` and ``flow_l1_prior``, the median
+        flow of each patch of each frame over the windows; in patches)."""
         was_training = model.training
         model.eval()
         rows: dict[str, list[float]] = {k: [] for k in ("t_l1", "rho", "centre", "cv", "rot", "rot0")}
+        flows = []
         for j in range(0, len(self.windows), 8):
             chunk = self.windows[j : j + 8]
-            encodings = model(torch.stack([w["images"] for w in chunk]).to(device))["pose_enc"].float().cpu()
+            images = torch.stack([w["images"] for w in chunk]).to(device)
+            encodings = model(images)["pose_enc"].float().cpu()
+            if flow_probe is not None:
+                flows.extend(flow_probe(tuple(images.shape[-2:])).float().cpu())
             for w, encoding, poses in zip(chunk, encodings, encoding_poses(encodings)):
                 truth = w["truth"]
                 rows["t_l1"].append(float((encoding[1:, :3] - w["pose_enc"][1:, :3]).abs().mean()))
@@ -350,13 +463,18 @@ class LearningCurve:
                 rows["rot0"].append(float(torch.rad2deg(rotation_angle(truth[1:, :3, :3])).mean()))
         model.train(was_training)
         mean = {k: statistics.mean(v) for k, v in rows.items()}
-        return {
+        measured = {
             "t_l1": mean["t_l1"],
             "t_l1_constant": self.constant_l1,
             "order_rho": mean["rho"],
             "centre_ratio": mean["centre"] / mean["cv"],
             "rotation_ratio": mean["rot"] / mean["rot0"],
         }
+        if flow_probe is not None:
+            measured.update(
+                flow_l1=self._flow_l1(flows), flow_l1_zero=self.zero_flow_l1, flow_l1_prior=self.prior_flow_l1
+            )
+        return measured
 
 
 def learning_rate_factor(step: int, steps: int, warmup: int = 200) -> float:
@@ -375,7 +493,9 @@ class TrainState:
         self.directory = directory
         self.path = directory / "state.pt" if directory else None
 
-    def save(self, model, optimizer, step: int, generator: torch.Generator, settings: Settings) -> None:
+    def save(
+        self, model, optimizer, step: int, generator: torch.Generator, settings: Settings, flow_probe=None
+    ) -> None:
         if self.path is None:
             return
         self.directory.mkdir(parents=True, exist_ok=True)
@@ -384,6 +504,7 @@ class TrainState:
             "step": step,
             "model": model.state_dict(),
             "optimizer": optimizer.state_dict(),
+            "flow_probe": flow_probe.state_dict() if flow_probe is not None else {},
             "generator": generator.get_state(),
             "torch_rng": torch.get_rng_state(),
         }
@@ -421,13 +542,17 @@ def train(
     data = render_training_set(
         settings.sequences, settings.frames, seed=100 + settings.seed, margin=settings.rotation_jitter > 0
     )
-    curve = LearningCurve(curve_frames)
+    curve = LearningCurve(curve_frames, settings.patch)
     print(f"rendered {settings.sequences} x {settings.frames} frames in {time.time() - t0:.0f} s", flush=True)
     model = build_vggt(stand_in_config(settings)).to(device)
-    optimizer = torch.optim.AdamW(model.parameters(), lr=settings.lr, weight_decay=0.01)
+    flow_probe = FlowProbe(model).to(device) if settings.flow_weight > 0 else None
+    trained = list(model.parameters()) + (list(flow_probe.parameters()) if flow_probe else [])
+    optimizer = torch.optim.AdamW(trained, lr=settings.lr, weight_decay=0.01)
     step = 0
     if saved is not None:
         model.load_state_dict(saved["model"])
+        if flow_probe is not None:
+            flow_probe.load_state_dict(saved["flow_probe"])
         optimizer.load_state_dict(saved["optimizer"])
         generator.set_state(saved["generator"])
         torch.set_rng_state(saved["torch_rng"])
@@ -440,29 +565,37 @@ def train(
     start = last_save = time.time()
     budget = (minutes or 0.0) * 60.0
     curve_path = state_dir / "curve.csv" if state_dir else None
-    with_points = settings.point_weight > 0
+    with_points = settings.point_weight > 0 or settings.flow_weight > 0
+    patch = settings.patch if settings.flow_weight > 0 else 0
     last_step = min(settings.steps, step + sitting_steps) if sitting_steps else settings.steps
     while step < last_step and not (budget and time.time() - start >= budget):
         for group in optimizer.param_groups:
             group["lr"] = settings.lr * learning_rate_factor(step, settings.steps)
         window = int(torch.randint(settings.min_window, settings.max_window + 1, (1,), generator=generator))
         batch = sample_batch(
-            data, settings.batch, window, generator, settings.max_step, settings.rotation_jitter, with_points
-        )
+            data, settings.batch, window, generator, settings.max_step, settings.rotation_jitter, with_points,
+            patch,
+        )  # fmt: skip
         batch = {key: value.to(device) for key, value in batch.items()}
         with autocast:
-            total, parts = pretrain_loss(model, batch, settings)
+            if step < settings.flow_warmup:
+                total, parts = flow_loss(model, flow_probe, batch)
+            else:
+                total, parts = pretrain_loss(model, batch, settings, flow_probe=flow_probe)
         optimizer.zero_grad(set_to_none=True)
         total.backward()
-        torch.nn.utils.clip_grad_norm_(model.parameters(), 1.0)
+        torch.nn.utils.clip_grad_norm_(trained, 1.0)
         optimizer.step()
         if step % log_every == 0:
             losses = "  ".join(f"{k} {v:.4f}" for k, v in parts.items())
             print(f"step {step:6d}  {time.time() - start:6.0f} s  {losses}", flush=True)
         if step % eval_every == 0 or step == settings.steps - 1:
             with autocast:
-                measured = curve.measure(model, settings.device)
-            print("curve " + json.dumps({"step": step, **{k: round(v, 4) for k, v in measured.items()}}), flush=True)
+                measured = curve.measure(model, settings.device, flow_probe)
+            print(
+                "curve " + json.dumps({"step": step, **{k: round(v, 4) for k, v in measured.items()}}),
+                flush=True,
+            )
             if curve_path is not None:
                 curve_path.parent.mkdir(parents=True, exist_ok=True)
                 header = not curve_path.exists()
@@ -472,9 +605,9 @@ def train(
                     handle.write(f"{step}," + ",".join(f"{v:.6f}" for v in measured.values()) + "\n")
         step += 1
         if time.time() - last_save >= save_minutes * 60.0:
-            state.save(model, optimizer, step, generator, settings)
+            state.save(model, optimizer, step, generator, settings, flow_probe)
             last_save = time.time()
-    state.save(model, optimizer, step, generator, settings)
+    state.save(model, optimizer, step, generator, settings, flow_probe)
     finished = step >= settings.steps
     print(f"step {step} of {settings.steps} after {time.time() - start:.0f} s this sitting", flush=True)
     return model.eval(), finished
@@ -532,9 +665,16 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
     add("--patch", type=int, default=defaults.patch, help="patch size (pixels)")
     add("--layer-scale", type=float, default=defaults.layer_scale, help="aggregator LayerScale init")
     add("--rotation-weight", type=float, default=defaults.rotation_weight, help="quaternion slot weight")
-    add("--translation-weight", type=float, default=defaults.translation_weight, help="translation slot weight")
+    add(
+        "--translation-weight",
+        type=float,
+        default=defaults.translation_weight,
+        help="translation slot weight",
+    )
     add("--path-weight", type=float, default=defaults.path_weight, help="translation / mean step loss weight")
     add("--point-weight", type=float, default=defaults.point_weight, help="frame-0 point-map loss weight")
+    add("--flow-weight", type=float, default=defaults.flow_weight, help="patch flow-to-frame-0 loss weight")
+    add("--flow-warmup", type=int, default=0, help="first N steps train the aggregator on flow alone")
     add("--min-window", type=int, default=defaults.min_window, help="shortest training window")
     add("--max-window", type=int, default=defaults.max_window, help="longest training window")
     add("--max-step", type=int, default=defaults.max_step, help="largest frame step inside a window")

@@ -112,3 +112,33 @@ def test_bf16_autocast_smoke_step(script):
         total, parts = script.pretrain_loss(model, batch, settings)
     total.backward()
     assert torch.isfinite(total) and set(parts) == {"camera", "path", "depth", "point"}
+
+
+def test_patch_flow_tracks_patches_into_frame0(script):
+    """Frame 0 does not move; a later frame's patches, read at their tracked place in frame 0, look
+    like themselves far more than at the same place (a real displacement, in patch units)."""
+    seq = script.render_training_set(2, 30, seed=100)[1]  # a drive without a stop
+    patch, idx = 14, torch.arange(20, 28, 2)
+    target = script.window_targets(seq.images[idx], seq.depth[idx], seq.gt_poses[idx], seq.K, True, patch)
+    flow, valid = target["flow"], target["flow_valid"]
+    assert flow.shape == (4, script.SIZE[0] // patch, script.SIZE[1] // patch, 2)
+    assert float(flow[0].abs().max()) < 1e-9 and float(valid[0].float().mean()) > 0.5  # sky is invalid
+    height, width = script.SIZE
+    rows, cols = torch.meshgrid(torch.arange(height // patch), torch.arange(width // patch), indexing="ij")
+    centre = torch.stack([cols, rows], -1).float() * patch + (patch - 1) / 2
+    tracked = centre + flow[3] * patch
+
+    def to_grid(uv):
+        return torch.stack([(uv[..., 0] + 0.5) / width * 2 - 1, (uv[..., 1] + 0.5) / height * 2 - 1], -1)
+
+    grid, same = to_grid(tracked), to_grid(centre)
+    frame3 = torch.nn.functional.avg_pool2d(seq.images[idx[3]][None], patch)[0]
+    blurred0 = torch.nn.functional.avg_pool2d(seq.images[idx[0]][None], patch, stride=1, padding=patch // 2)
+    blurred0 = blurred0[..., :height, :width]
+
+    def error(at):
+        sampled = torch.nn.functional.grid_sample(blurred0, at[None], align_corners=False)[0]
+        return float((sampled - frame3).abs().mean(0)[valid[3]].mean())
+
+    assert float(flow[3].norm(dim=-1)[valid[3]].mean()) > 0.2  # it moved
+    assert error(grid) < 0.6 * error(same)
