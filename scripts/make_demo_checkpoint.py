@@ -48,6 +48,7 @@ import json
 import math
 import os
 import statistics
+import sys
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -114,6 +115,32 @@ class Settings:
     rotation_jitter: float = 0.0
     device: str = "cpu"
     precision: str = "fp32"
+    schedule_minutes: float = 0.0  # > 0: warm-up and cosine over this much wall clock, not ``steps``
+
+
+PROFILES: dict[str, dict[str, Any]] = {
+    # One H100 in at most 6 minutes (benchmarks/gpu_pretrain.sh): a 4x wider, deeper stand-in,
+    # 4x the training streets, 8x the batch, bf16 autocast, a wall-clock schedule.
+    "gpu": {
+        "device": "cuda",
+        "precision": "bf16",
+        "width": 128,
+        "depth": 8,
+        "heads": 4,
+        "batch": 32,
+        "sequences": 96,
+        "lr": 4e-4,
+        "steps": 6000,
+        "schedule_minutes": 5.0,
+        "flow_weight": 1.0,
+        "path_weight": 1.0,
+        "flow_warmup": 1500,
+        "layer_scale": 1.0,
+        "min_window": 2,
+        "max_window": 6,
+    },
+}
+"""Named settings (``--profile``); explicit flags still override them."""
 
 
 def stand_in_config(settings: Settings) -> VGGTConfig:
@@ -148,30 +175,39 @@ def stand_in_config(settings: Settings) -> VGGTConfig:
     return config.with_heads(heads)
 
 
-def render_training_set(count: int, frames: int, seed: int, margin: bool = False) -> list:
+def render_training_sequence(index: int, frames: int, seed: int, margin: bool = False):
+    """The ``index``-th training sequence (see :func:`render_training_set`)."""
+    size = (SIZE[0] + 2 * MARGIN[0], SIZE[1] + 2 * MARGIN[1]) if margin else SIZE
+    g = torch.Generator().manual_seed(seed + index)
+    u = torch.rand(4, generator=g).tolist()
+    return render_sequence(
+        "clear",
+        frames,
+        size=size,
+        seed=seed + index,
+        route=ROUTES[index % len(ROUTES)],
+        stops=int(index % 3 == 0),
+        focal_scale=(0.8 + 0.5 * u[0]) * (SIZE[1] / size[1] if margin else 1.0),
+        principal_dx=0.06 * (u[1] - 0.5),
+        principal_dy=0.06 * (u[2] - 0.5),
+        speed_change=0.5 * u[3],
+    )
+
+
+def render_training_set(count: int, frames: int, seed: int, margin: bool = False, workers: int = 1) -> list:
     """``count`` clear sequences of ``frames`` frames at :data:`SIZE` (plus :data:`MARGIN` on each
     side when ``margin``, with the focal length of the unmargined frame), cycling through the routes
-    with random focal scale, principal point, stops and speed changes."""
-    size = (SIZE[0] + 2 * MARGIN[0], SIZE[1] + 2 * MARGIN[1]) if margin else SIZE
-    sequences = []
-    for i in range(count):
-        g = torch.Generator().manual_seed(seed + i)
-        u = torch.rand(4, generator=g).tolist()
-        sequences.append(
-            render_sequence(
-                "clear",
-                frames,
-                size=size,
-                seed=seed + i,
-                route=ROUTES[i % len(ROUTES)],
-                stops=int(i % 3 == 0),
-                focal_scale=(0.8 + 0.5 * u[0]) * (SIZE[1] / size[1] if margin else 1.0),
-                principal_dx=0.06 * (u[1] - 0.5),
-                principal_dy=0.06 * (u[2] - 0.5),
-                speed_change=0.5 * u[3],
-            )
-        )
-    return sequences
+    with random focal scale, principal point, stops and speed changes; rendered by ``workers``
+    processes (the same sequences whatever the count)."""
+    if workers <= 1:
+        return [render_training_sequence(i, frames, seed, margin) for i in range(count)]
+    from concurrent.futures import ProcessPoolExecutor
+    from functools import partial
+    from multiprocessing import get_context
+
+    job = partial(render_training_sequence, frames=frames, seed=seed, margin=margin)
+    with ProcessPoolExecutor(workers, mp_context=get_context("spawn")) as pool:
+        return list(pool.map(job, range(count)))
 
 
 def _jitter_rotations(frames: int, generator: torch.Generator) -> torch.Tensor:
@@ -528,6 +564,7 @@ def train(
     save_minutes: float = 5.0,
     curve_frames: int = 60,
     sitting_steps: int | None = None,
+    render_workers: int = 1,
 ) -> tuple[torch.nn.Module, bool]:
     """Pre-train (or continue) for this sitting (``minutes`` of wall clock or ``sitting_steps``
     steps, whichever ends first); returns ``(model in eval mode, schedule finished)``."""
@@ -540,7 +577,11 @@ def train(
     generator = torch.Generator().manual_seed(settings.seed)
     t0 = time.time()
     data = render_training_set(
-        settings.sequences, settings.frames, seed=100 + settings.seed, margin=settings.rotation_jitter > 0
+        settings.sequences,
+        settings.frames,
+        seed=100 + settings.seed,
+        margin=settings.rotation_jitter > 0,
+        workers=render_workers,
     )
     curve = LearningCurve(curve_frames, settings.patch)
     print(f"rendered {settings.sequences} x {settings.frames} frames in {time.time() - t0:.0f} s", flush=True)
@@ -568,9 +609,15 @@ def train(
     with_points = settings.point_weight > 0 or settings.flow_weight > 0
     patch = settings.patch if settings.flow_weight > 0 else 0
     last_step = min(settings.steps, step + sitting_steps) if sitting_steps else settings.steps
+    timed = settings.schedule_minutes * 60.0
+    if timed:
+        last_step = sitting_steps or 10**9
     while step < last_step and not (budget and time.time() - start >= budget):
+        if timed and time.time() - start >= timed:
+            break
+        progress_steps = (time.time() - start) / timed * settings.steps if timed else step
         for group in optimizer.param_groups:
-            group["lr"] = settings.lr * learning_rate_factor(step, settings.steps)
+            group["lr"] = settings.lr * learning_rate_factor(int(progress_steps), settings.steps)
         window = int(torch.randint(settings.min_window, settings.max_window + 1, (1,), generator=generator))
         batch = sample_batch(
             data, settings.batch, window, generator, settings.max_step, settings.rotation_jitter, with_points,
@@ -608,7 +655,7 @@ def train(
             state.save(model, optimizer, step, generator, settings, flow_probe)
             last_save = time.time()
     state.save(model, optimizer, step, generator, settings, flow_probe)
-    finished = step >= settings.steps
+    finished = step >= settings.steps or bool(timed and time.time() - start >= timed)
     print(f"step {step} of {settings.steps} after {time.time() - start:.0f} s this sitting", flush=True)
     return model.eval(), finished
 
@@ -683,8 +730,22 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
     add("--device", default=defaults.device, help="cpu or cuda")
     add("--precision", choices=("fp32", "bf16"), default=defaults.precision, help="bf16 = autocast")
     add("--threads", type=int, default=2, help="torch CPU threads (default 2)")
+    add("--render-workers", type=int, default=1, help="processes rendering the training set")
+    add("--schedule-minutes", type=float, default=0.0, help="time-based schedule (one sitting, e.g. a GPU)")
     add("--out", type=Path, default=DEFAULT_OUT, help=f"output file (default {DEFAULT_OUT})")
+    add("--profile", choices=sorted(PROFILES), help="named settings, e.g. gpu (flags given still win)")
     args = parser.parse_args(argv)
+    if args.profile:
+        words = sys.argv[1:] if argv is None else argv
+        given = {
+            action.dest
+            for action in parser._actions
+            for word in words
+            if any(word == o or word.startswith(o + "=") for o in action.option_strings)
+        }
+        for key, value in PROFILES[args.profile].items():
+            if key not in given:
+                setattr(args, key, value)
     if args.resume and args.state is None:
         parser.error("--resume needs --state DIR")
     return args
@@ -697,7 +758,13 @@ def main(argv: list[str] | None = None) -> Path | None:
     fields = {f.name for f in dataclasses.fields(Settings)}
     settings = Settings(**{k: v for k, v in vars(args).items() if k in fields})
     model, finished = train(
-        settings, args.state, args.resume, args.minutes, args.eval_every, save_minutes=args.save_minutes
+        settings,
+        args.state,
+        args.resume,
+        args.minutes,
+        args.eval_every,
+        save_minutes=args.save_minutes,
+        render_workers=args.render_workers,
     )
     if not finished:
         print(f"schedule unfinished: continue with --state {args.state} --resume", flush=True)

@@ -142,3 +142,30 @@ def test_patch_flow_tracks_patches_into_frame0(script):
 
     assert float(flow[3].norm(dim=-1)[valid[3]].mean()) > 0.2  # it moved
     assert error(grid) < 0.6 * error(same)
+
+
+def test_gpu_profile_fits_the_packaged_budget_and_flags_still_win(script):
+    args = script.parse_args(["--profile", "gpu", "--batch", "8"])
+    assert args.device == "cuda" and args.precision == "bf16" and args.batch == 8 and args.width == 128
+    fields = {f.name for f in script.dataclasses.fields(script.Settings)}
+    settings = script.Settings(**{k: v for k, v in vars(args).items() if k in fields})
+    config = script.stand_in_config(settings).with_heads(["camera", "depth"])
+    parameters = sum(p.numel() for p in script.build_vggt(config).parameters())
+    assert parameters * 4 <= script.MAX_PACKAGED_BYTES  # float32 within the 25 MB budget
+    assert parameters > 4 * 756_604  # and several times the old stand-in
+
+
+@pytest.mark.slow
+def test_gpu_pretrain_script_smoke_path(tmp_path):
+    """benchmarks/gpu_pretrain.sh end to end on the CPU at toy size (SMOKE=1)."""
+    import os
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    root = Path(__file__).resolve().parents[1]
+    env = {**os.environ, "SMOKE": "1", "OUT": str(tmp_path), "PYTHON": sys.executable}
+    done = subprocess.run(["bash", str(root / "benchmarks" / "gpu_pretrain.sh")], env=env, timeout=1800)
+    assert done.returncode == 0
+    assert (tmp_path / "pretrain" / "stand-in.safetensors").is_file()
+    assert "constant velocity" in (tmp_path / "pretrain" / "suite.log").read_text()

@@ -91,3 +91,27 @@ def test_fresh_camera_head_starts_at_identity_motion():
         2 * math.atan(0.5 * math.tan(math.radians(30.0))), abs=1e-6
     )
     assert torch.allclose(K[0, :2, 2], data_K[0, :2, 2])
+
+
+def test_vggt_depth_reading_keeps_a_pretrained_heads_depth_within_the_range():
+    from gpa_adapt.adapt.heads import vggt_depth
+
+    raw = torch.tensor([0.01, 0.3, 3.0, 500.0]).reshape(1, 1, 1, 4, 1)
+    depth, disp = vggt_depth(raw, 0.05, 80.0)
+    torch.testing.assert_close(depth[0, 0, 0], torch.tensor([0.05, 0.3, 3.0, 80.0]))
+    torch.testing.assert_close(disp, 1 / depth)
+    # the monodepth2 reading compresses the same head's depths (why pretrained heads read as vggt)
+    squeezed, _ = gpa_depth(raw, 0.05, 80.0)
+    assert float(squeezed[0, 0, 0, 2] / squeezed[0, 0, 0, 1]) < 0.5 * 3.0 / 0.3
+
+
+def test_depth_reading_auto_follows_the_initialisation():
+    from gpa_adapt.errors import ConfigError
+    from gpa_adapt.recipe import load_recipe
+
+    assert load_recipe("bench").heads.depth_reading == "vggt"  # backbone.init: full
+    assert load_recipe("base").heads.depth_reading == "monodepth2"  # fresh heads
+    assert load_recipe("bench", ["backbone.init=heads"]).heads.depth_reading == "monodepth2"
+    assert load_recipe("base", ["heads.depth_reading=vggt"]).heads.depth_reading == "vggt"
+    with pytest.raises(ConfigError, match=r"heads\.depth_reading"):
+        load_recipe("base", ["heads.depth_reading=linear"])

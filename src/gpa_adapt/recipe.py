@@ -211,6 +211,8 @@ def _to_recipe(cfg: DictConfig, origin: str) -> Recipe:
         first_line = str(err).splitlines()[0] if str(err) else type(err).__name__
         raise ConfigError(f"{origin}: bad value for recipe key {key!r}: {first_line}") from None
     assert isinstance(recipe, Recipe)
+    if recipe.heads.depth_reading == "auto":
+        recipe.heads.depth_reading = "vggt" if recipe.backbone.init == "full" else "monodepth2"
     return recipe
 
 

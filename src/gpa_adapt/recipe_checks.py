@@ -123,7 +123,7 @@ def _check_model(recipe: Recipe) -> None:
     _choice("backbone.init", recipe.backbone.init, sorted(INIT_MODES))
     heads = recipe.heads
     _choice("heads.mode", heads.mode, ("gpa", "vggt"))
-    _choice("heads.depth_reading", heads.depth_reading, ("monodepth2", "vggt"))
+    _choice("heads.depth_reading", heads.depth_reading, ("auto", "monodepth2", "vggt"))
     _number("heads.min_depth", heads.min_depth, 0.0, open_low=True)
     if not _is_number(heads.max_depth) or heads.max_depth <= heads.min_depth:
         raise _fail("heads.max_depth", heads.max_depth, f"a number > heads.min_depth = {heads.min_depth}")

@@ -61,16 +61,17 @@ class HeadsSection:
     """How the camera/depth outputs are read (``mode: gpa`` or VGGT's own ``mode: vggt``).
 
     ``depth_reading`` is how the GPA depth branch reads the depth head: ``monodepth2`` (the paper's
-    normalised inverse depth, for fresh heads) or ``vggt`` (the head's own depth, clamped: a
-    pretrained head keeps the depth it was trained to give); ``min_depth``/``max_depth`` bound
-    either reading (network units); ``focal_range`` bounds the predicted focal lengths to
-    ``f_data * (1 ± range)`` (log-symmetric); ``principal_range`` bounds the principal point to
-    ``c_data ± range * (W, H)``; ``init_fov_deg`` is the horizontal field of view a fresh camera
-    head starts at.
+    normalised inverse depth, for fresh heads), ``vggt`` (the head's own depth, clamped: a
+    pretrained head keeps the depth it was trained to give) or ``auto`` (``vggt`` with
+    ``backbone.init: full``, else ``monodepth2``; resolved when the recipe is loaded);
+    ``min_depth``/``max_depth`` bound either reading (network units); ``focal_range`` bounds the
+    predicted focal lengths to ``f_data * (1 ± range)`` (log-symmetric); ``principal_range`` bounds
+    the principal point to ``c_data ± range * (W, H)``; ``init_fov_deg`` is the horizontal field of
+    view a fresh camera head starts at.
     """
 
     mode: str = "gpa"
-    depth_reading: str = "monodepth2"
+    depth_reading: str = "auto"
     min_depth: float = 0.1
     max_depth: float = 100.0
     focal_range: float = 0.25

@@ -136,7 +136,8 @@ def vggt_depth(depth_raw: Tensor, min_depth: float, max_depth: float) -> tuple[T
 
 
 DEPTH_READINGS = {"monodepth2": gpa_depth, "vggt": vggt_depth}
-"""``heads.depth_reading`` -> the function reading the depth head's first channel."""
+"""``heads.depth_reading`` -> the function reading the depth head's first channel (an unresolved
+``auto``, from a section built without :func:`~gpa_adapt.recipe.load_recipe`, reads as monodepth2)."""
 
 
 def vggt_camera(encoding: Tensor, image_hw: tuple[int, int]) -> tuple[Tensor, Tensor]:
@@ -171,7 +172,7 @@ def read_heads(
     if intrinsics is None:
         intrinsics = vggt_camera(encoding.detach(), image_hw)[1]
     poses, K = gpa_camera(encoding, image_hw, intrinsics, heads.focal_range, heads.principal_range)
-    reading = DEPTH_READINGS.get(heads.depth_reading)
+    reading = DEPTH_READINGS.get("monodepth2" if heads.depth_reading == "auto" else heads.depth_reading)
     if reading is None:
         raise ConfigError(
             f"heads.depth_reading must be one of {sorted(DEPTH_READINGS)}, got {heads.depth_reading!r}"
