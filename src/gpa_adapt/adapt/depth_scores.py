@@ -40,10 +40,10 @@ def depth_metric(section: EvalSection) -> DepthErrors:
 
 def depth_summary(metric: DepthErrors, section: EvalSection) -> dict[str, Any] | None:
     """``{abs_rel, ..., a3, frames, scaling}`` of a metric, or None when no frame had ground truth."""
+    if int(metric.images) == 0:
+        return None
     result = metric.compute()
     frames = int(result["images"])
-    if frames == 0:
-        return None
     out: dict[str, Any] = {key: float(result[key]) for key in DEPTH_METRICS}
     out.update(frames=frames, scaling=section.depth_scaling)
     return out
