@@ -9,6 +9,13 @@
 # camera head makes the per-window translation jitter (ATE 2.73 m at x1, 3.98 at x3, 5.26 at x10 with
 # a 50-step head-only warm-up; a 30-step head-only warm-up at x1 changes nothing, 2.72 m).
 #
+# Depth: the pretrained depth head is read as it is (heads.depth_reading: auto -> vggt with init
+# full), clamped to [0.05, 80] network units: the paper's normalised inverse depth compresses a
+# pretrained head's depth (demo AbsRel 0.436 against 0.368) and a floor of 0.5 clamps the near
+# road. Chosen on the whole suite (benchmarks/RESULTS.md): mean ATE after adaptation 1.482 m with
+# min_depth 0.05, 1.588 with 0.5, 1.666 with the monodepth2 reading; lr 2e-4 is worse (>= 1.6 on
+# every target run).
+#
 # Step budget: a short, gentle adaptation (150 steps at lr 5e-5; global-attention blocks at a tenth
 # of that through base's lr_scale, frame blocks frozen).
 defaults: [base]
@@ -18,7 +25,7 @@ backbone:
 freeze:
   train: [aggregator.global_blocks.*, camera_head, depth_head]
 heads:
-  min_depth: 0.5
+  min_depth: 0.05
   max_depth: 80.0
 optim:
   lr: 5.0e-5
