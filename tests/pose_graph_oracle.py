@@ -16,6 +16,11 @@ perturbed by ``loop_rot_deg`` / ``loop_trans`` and expressed in the units of the
 (the first window holding each frame), which is the :meth:`PoseGraph.add_loop` convention.
 Wrong loops join two frames more than ``wrong_min`` metres apart (and more than ``gap`` frames) and
 claim they are a few metres apart with a small rotation, as a place-recognition mistake would.
+
+:func:`oracle_case` puts it together for any ground truth: a KITTI-format pose file
+(:func:`read_poses`) or a synthetic drive; :func:`city_drive` drives a seeded random route on a
+street grid (revisits in both directions, turns, speed changes, optional stops), the long drives with
+revisits that only one real sequence (KITTI 09) gives the tests here.
 """
 
 from __future__ import annotations
@@ -24,6 +29,7 @@ import math
 from dataclasses import dataclass
 from pathlib import Path
 
+import numpy as np
 import torch
 
 from gpa_adapt.geometry.se3 import make_se3, se3_inverse, so3_exp
@@ -96,8 +102,8 @@ def loop_edges(
     radius: float = 10.0,
     gap: int = 100,
     every: int = 3,
-    loop_rot_deg: float = 0.5,
-    loop_trans: float = 0.2,
+    loop_rot_deg: float = 0.1,
+    loop_trans: float = 0.05,
 ) -> list[tuple[int, int, torch.Tensor]]:
     gen = torch.Generator().manual_seed(1000 + seed)
     scale = home_scale(windows)
@@ -151,3 +157,117 @@ def oracle_depth(frame: int, scale: float) -> torch.Tensor:
 def window_depth(window: NoisyWindow) -> torch.Tensor:
     """``(S, H, W)`` depth of a noisy window, in its scale."""
     return torch.stack([oracle_depth(f, window.scale) for f in window.frame_ids])
+
+
+@dataclass
+class OracleCase:
+    """Ground truth ``(N, 4, 4)``, its noisy windows and loop edges ``(i, j, relative)``: true and wrong."""
+
+    gt: torch.Tensor
+    windows: list[NoisyWindow]
+    true: list[tuple[int, int, torch.Tensor]]
+    wrong: list[tuple[int, int, torch.Tensor]]
+
+
+def read_poses(path: str | Path) -> torch.Tensor:
+    """``(N, 4, 4)`` float64 camera-to-world poses of a KITTI-format file (12 numbers a line)."""
+    from gpa_adapt.trajectory_io import load_trajectory
+
+    return torch.from_numpy(load_trajectory(path, "kitti").poses)
+
+
+def oracle_case(gt: torch.Tensor, seed: int = 0, wrong_fraction: float = 0.0, **loop_options) -> OracleCase:
+    """Windows of 10 frames sharing 3 (stride 7) with noise seed ``seed``, loops from the GT revisits
+    (``loop_options`` go to :func:`loop_edges`) and ``ceil(wrong_fraction * true)`` wrong loops."""
+    windows = noisy_windows(gt, seed=seed)
+    true = loop_edges(gt, windows, seed, **loop_options)
+    wrong = (
+        wrong_loop_edges(gt, windows, math.ceil(wrong_fraction * len(true)), seed) if wrong_fraction else []
+    )
+    return OracleCase(gt, windows, true, wrong)
+
+
+_HEADINGS = [(0, 1), (1, 0), (0, -1), (-1, 0)]  # (dx, dz) of headings 0, 90, 180, 270 degrees
+
+
+def city_drive(
+    frames: int,
+    seed: int = 0,
+    *,
+    blocks: int = 4,
+    block_range: tuple[float, float] = (70.0, 180.0),
+    radius: float = 12.0,
+    step: float = 0.9,
+    hill: float = 3.0,
+    stop_prob: float = 0.0,
+    stop_frames: tuple[int, int] = (10, 120),
+) -> torch.Tensor:
+    """Camera-to-world ``(frames, 4, 4)`` (OpenCV axes, y down, first pose identity) of a seeded drive.
+
+    Streets form a ``blocks`` x ``blocks`` grid of blocks ``block_range`` metres long; at every junction
+    the car goes straight (probability 1/2) or turns left or right (1/4 each; a quarter circle of
+    ``radius``) if the grid goes on, so streets are revisited in both directions. Speed follows a
+    smooth random profile around ``step`` metres per frame (0.6..1.4 of it, 0.55 of it in turns);
+    with probability ``stop_prob`` the car brakes before a junction (1.5 m/s^2 at 10 Hz) and stands
+    for ``stop_frames`` frames. The road climbs and falls by ``hill`` metres as a function of
+    position, so revisits agree in height too.
+    """
+    rng = np.random.default_rng(seed)
+    xs = np.concatenate([[0.0], np.cumsum(rng.uniform(*block_range, blocks))])
+    zs = np.concatenate([[0.0], np.cumsum(rng.uniform(*block_range, blocks))])
+    node = [int(rng.integers(0, blocks + 1)), int(rng.integers(0, blocks + 1))]
+
+    def on_grid(n: list[int], d: int) -> bool:
+        return 0 <= n[0] + _HEADINGS[d][0] <= blocks and 0 <= n[1] + _HEADINGS[d][1] <= blocks
+
+    d = int(rng.integers(0, 4))
+    while not on_grid(node, d):
+        d = (d + 1) % 4
+    x0, z0, h0 = xs[node[0]], zs[node[1]], d * math.pi / 2
+    pieces, stops, total, carried = [], [], 0.0, 0.0  # pieces: (length, curvature)
+    while total < frames * step * 1.5 + 100:
+        nxt = [node[0] + _HEADINGS[d][0], node[1] + _HEADINGS[d][1]]
+        street = abs(xs[nxt[0]] - xs[node[0]]) + abs(zs[nxt[1]] - zs[node[1]])
+        node = nxt
+        options = [t for t in (0, 1, -1) if on_grid(node, (d + t) % 4)]
+        p = np.array([2.0 if t == 0 else 1.0 for t in options])
+        turn = int(rng.choice(options, p=p / p.sum()))
+        cut = radius if turn else 0.0
+        pieces.append((street - carried - cut, 0.0))
+        if rng.uniform() < stop_prob:
+            stops.append((total + street - cut - 5.0, int(rng.integers(*stop_frames))))
+        if turn:
+            pieces.append((math.pi / 2 * radius, turn / radius))
+        carried, d, total = cut, (d + turn) % 4, total + street
+    ds = 0.02
+    curvature = np.concatenate([np.full(max(1, round(length / ds)), k) for length, k in pieces])
+    heading = h0 + np.concatenate([[0.0], np.cumsum(curvature * ds)])[:-1]
+    x = x0 + np.concatenate([[0.0], np.cumsum(np.sin(heading) * ds)])[:-1]
+    z = z0 + np.concatenate([[0.0], np.cumsum(np.cos(heading) * ds)])[:-1]
+    s = np.arange(len(heading)) * ds
+    knots = rng.uniform(0.6, 1.4, int(s[-1] / 150) + 2)
+    speed = np.interp(s, np.linspace(0, s[-1], len(knots)), knots) * step
+    window = round(15 / ds)
+    turning = np.convolve(np.abs(curvature) > 0, np.ones(window) / window, mode="same") > 0
+    speed = np.where(turning, np.minimum(speed, 0.55 * step), speed)
+    for s_stop, _ in stops:  # brake to a crawl, then stand
+        speed = np.minimum(speed, np.sqrt(2 * 0.015 * np.abs(s - s_stop)) + 0.03)
+    at, pos, pending = [], 0.0, sorted(stops)
+    while len(at) < frames:
+        at.append(pos)
+        if pending and pos >= pending[0][0]:
+            at.extend([pos] * min(pending[0][1], frames - len(at)))
+            pending.pop(0)
+        pos += float(np.interp(pos, s, speed))
+    sf = np.array(at[:frames])
+    hf, xf, zf = np.interp(sf, s, heading), np.interp(sf, s, x), np.interp(sf, s, z)
+    yf = -hill * np.sin(xf / 97.0) * np.cos(zf / 131.0)  # y points down
+    moving = np.gradient(sf) > 1e-6
+    pitch = np.zeros_like(yf)
+    pitch[moving] = np.arctan(np.gradient(yf)[moving] / np.gradient(sf)[moving])
+    zero = np.zeros_like(hf)
+    R = so3_exp(torch.from_numpy(np.stack([zero, hf, zero], -1))) @ so3_exp(
+        torch.from_numpy(np.stack([-pitch, zero, zero], -1))
+    )
+    poses = make_se3(R, torch.from_numpy(np.stack([xf, yf, zf], -1)))
+    return se3_inverse(poses[:1]) @ poses

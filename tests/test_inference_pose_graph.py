@@ -15,14 +15,16 @@ import torch
 from gpa_adapt.errors import ConfigError, DataError
 from gpa_adapt.geometry.se3 import make_se3, se3_inverse, so3_exp
 from gpa_adapt.inference import PoseGraph, WindowPrediction, chain_windows
-from gpa_adapt.inference.loop_selection import select_loops
+from gpa_adapt.inference.loop_selection import ChainUncertainty, _sim_parts, select_loops
 from gpa_adapt.metrics import evaluate_trajectories
 from gpa_adapt.trajectory_io import load_trajectory
 from pose_graph_oracle import (
     DEPTH_K,
     KITTI_09,
+    city_drive,
     loop_edges,
     noisy_windows,
+    oracle_case,
     window_depth,
     window_ids,
     wrong_loop_edges,
@@ -154,6 +156,103 @@ def test_exact_loops_close_a_circle_with_scale_drift():
     assert results[True] < results[False] / 10, results
 
 
+def test_known_yaw_drift_closed_to_a_stated_tolerance():
+    """1.25 laps of a 30 m circle in exact windows (each at its own unknown scale) but for a known
+    systematic drift: every step turns 0.002 rad (0.11 deg) too far. The chain ends 100 deg off and
+    4.1 m ATE from the truth; 17 exact loops over the last quarter lap spread the closure over the
+    edges, and since the drift is the same on every edge that is the right correction: 0.26 m ATE
+    (what is left is the bend inside each window, which the graph keeps rigid)."""
+    gt = circle(250, radius=30.0, laps=1.25)
+    bias = so3_exp(torch.tensor([0.0, 0.002, 0.0], dtype=torch.float64))
+    gen = torch.Generator().manual_seed(0)
+    windows, home = [], {}
+    for ids in window_ids(len(gt), 10, 3):
+        steps = se3_inverse(gt[ids[:-1]]) @ gt[ids[1:]]
+        steps[:, :3, :3] = steps[:, :3, :3] @ bias
+        poses = [torch.eye(4, dtype=torch.float64)]
+        for step in steps:
+            poses.append(poses[-1] @ step)
+        scale = math.exp(float(torch.empty(()).uniform_(math.log(0.2), math.log(5.0), generator=gen)))
+        poses = torch.stack(poses)
+        poses[:, :3, 3] *= scale
+        windows.append((ids, poses))
+        for f in ids:
+            home.setdefault(f, scale)
+
+    def loop(i: int, j: int) -> torch.Tensor:  # exact, in the home windows' units
+        T = se3_inverse(gt[i]) @ gt[j]
+        T[:3, :3] *= home[i] / home[j]
+        T[:3, 3] *= home[i]
+        return T
+
+    results = {}
+    for with_loops in (False, True):
+        graph = PoseGraph()
+        for ids, poses in windows:
+            graph.add_window(ids, poses)
+        if with_loops:
+            for i in range(0, 50, 3):
+                graph.add_loop(i, i + 200, loop(i, i + 200))
+        results[with_loops] = ate(gt, graph.optimize())
+    assert all(lp.accepted for lp in graph.loops)
+    assert 3.5 < results[False] < 5.0, results
+    assert results[True] < 0.35, results  # 1.2 % of the radius, 16x better than the chain
+
+
+def test_staged_initial_guess_survives_a_stop():
+    """Pose-only windows of an 1,100-frame drive with two long stops (oracle noise, 38 loops from GT
+    revisits, some across a stop): standing still, a window's poses fix no scale, so the chain's scale
+    after a stop is far off and Levenberg-Marquardt from the chain folds the map into a wrong minimum
+    (no better than the chain); from the staged guess the same graph closes the loops."""
+    case = oracle_case(city_drive(1100, 22, blocks=2, stop_prob=0.15), seed=0)
+    gains = {}
+    for init in ("chain", "staged"):
+        chained = PoseGraph(init=init)
+        closed = PoseGraph(init=init)
+        for w in case.windows:
+            chained.add_window(w.frame_ids, w.poses)
+            closed.add_window(w.frame_ids, w.poses)
+        for i, j, relative in case.true:
+            closed.add_loop(i, j, relative)
+        gains[init] = ate(case.gt, chained.optimize()) / ate(case.gt, closed.optimize())
+    assert gains["chain"] < 1.5 and gains["staged"] > 4, gains
+
+
+@pytest.mark.parametrize("wrong_fraction", [0.1, 0.3])
+def test_wrong_loops_rejected_on_a_city_drive(wrong_fraction):
+    """A 1,600-frame drive round a street grid (pose-only oracle windows, 168 loops from GT revisits in
+    both directions) with 10 % or 30 % wrong loops (places more than 200 m apart claimed to be a few
+    metres apart): every wrong loop is refused, almost every true one kept, and the trajectory is the
+    one the true loops alone give."""
+    case = oracle_case(city_drive(1600, 25, blocks=2), seed=0, wrong_fraction=wrong_fraction)
+    results = {}
+    for name, loops in (("none", []), ("true", case.true), ("mixed", case.true + case.wrong)):
+        graph = PoseGraph()
+        for w in case.windows:
+            graph.add_window(w.frame_ids, w.poses)
+        for i, j, relative in loops:
+            graph.add_loop(i, j, relative)
+        results[name] = ate(case.gt, graph.optimize())
+    accepted = [bool(lp.accepted) for lp in graph.loops]
+    assert not any(accepted[len(case.true) :])
+    assert sum(accepted[: len(case.true)]) >= 0.95 * len(case.true)
+    assert results["none"] / results["true"] > 6, results
+    assert results["mixed"] < 1.1 * results["true"], results
+
+
+def test_noise_model_is_pooled_from_the_overlaps():
+    """Windows with known per-step noise (0.05 deg rotation, 2 cm translation per axis, no bias): the
+    graph's pooled per-step estimates (``stats``, in the output's units) come back within 25 %."""
+    gt = city_drive(600, 3, blocks=2)
+    windows = noisy_windows(gt, seed=0, bias_deg=0.0)
+    graph = PoseGraph()
+    for w in windows:
+        graph.add_window(w.frame_ids, w.poses)
+    graph.optimize()
+    assert graph.stats["rotation_per_step"] == pytest.approx(math.radians(0.05), rel=0.25)
+    assert graph.stats["centre_per_step"] == pytest.approx(0.02 * windows[0].scale, rel=0.25)
+
+
 # ---------------------------------------------------------------------- loop selection
 
 
@@ -164,8 +263,13 @@ def straight(n: int, step: float = 1.0) -> torch.Tensor:
 
 
 def test_select_loops_drift_support_and_consistency():
+    """A straight road, one frame a metre, windows of 10 frames (window path 9 m): loops 0, 1 are a
+    supported true pair (the chain drifted 5 m over 300 m), 2 is the same revisit asking for another
+    correction (near 0 and 1 but consistent with neither: no support), 3 is a lone loop, 4 says that
+    frames 150 m apart are one place (a correction of the whole distance travelled: drift)."""
     C = straight(400)
     travelled = C[:, 2, 3]
+    window = torch.arange(400) // 10
     identity = torch.eye(4, dtype=torch.float64)
 
     def rel(i, j, offset=0.0):
@@ -173,20 +277,44 @@ def test_select_loops_drift_support_and_consistency():
         T[2, 3] += offset
         return T
 
-    # 0, 1: a supported true pair (the chain drifted 5 m over 300 m); 2: the same revisit but asking
-    # for a different correction (inconsistent with 0 and 1); 3: a lone loop; 4: "frames 150 m apart
-    # on a straight road are one place" (drift)
-    loops = [(10, 310, -5.0), (20, 320, -5.2), (15, 315, 30.0), (100, 380, -3.0), (200, 350, None)]
+    loops = [(10, 310, -5.0), (20, 320, -5.2), (15, 315, 30.0), (120, 380, -3.0), (200, 350, None)]
     relative = torch.stack([identity if off is None else rel(i, j, off) for i, j, off in loops])
     i = torch.tensor([lp[0] for lp in loops])
     j = torch.tensor([lp[1] for lp in loops])
-    selection = select_loops(C[i], C[j], relative, travelled[i], travelled[j], 9.0)
+    args = (C[i], C[j], relative, window[i], window[j], travelled[i], travelled[j], 9.0)
+    selection = select_loops(*args)
     assert selection.reasons == ["accepted", "accepted", "unsupported", "unsupported", "drift"]
     assert selection.accepted == [0, 1]
     assert selection.correction[4].item() == pytest.approx(150 / 150)
-    # with lone loops allowed, the contradicting one still loses to the larger consistent set
-    selection = select_loops(C[i], C[j], relative, travelled[i], travelled[j], 9.0, min_support=1)
-    assert selection.reasons == ["accepted", "accepted", "inconsistent", "accepted", "drift"]
+    # lone loops allowed, no drift test: the contradicting one conflicts with two and is dropped, not
+    # the pair; loop 4 conflicts with loop 3 near it (a tie: the later one goes)
+    selection = select_loops(*args, min_support=1, max_drift=None)
+    assert selection.reasons == ["accepted", "accepted", "inconsistent", "accepted", "inconsistent"]
+
+
+def test_select_loops_trust_an_uncertain_chain_less():
+    """A straight road whose chain shrank 10x after frame 200 (pose-only windows through a stop fix no
+    scale): two consistent true loops from before the stop to after it ask to move camera 250 by 45 m
+    over the 55.5 m the shrunk chain travelled, beyond the distance prior (0.5 of 55.5 + 2 x 9 m). With
+    the chain's uncertainty, where the stop's edges carry a log-scale sigma of 1, they are accepted;
+    a chain that claims to be sure of its scale still refuses them."""
+    C = straight(400)
+    shrunk = C.clone()
+    shrunk[200:, 2, 3] = 200 + (shrunk[200:, 2, 3] - 200) / 10
+    shrunk[200:, :3, :3] /= 10  # Sim(3) camera-to-world: camera units are 10x smaller in the world
+    window = torch.arange(400) // 10
+    travelled = shrunk[:, 2, 3]
+    i, j = torch.tensor([150, 155]), torch.tensor([250, 255])
+    relative = se3_inverse(C[i]) @ C[j]  # the true relative poses, unit scale on both sides
+    args = (shrunk[i], shrunk[j], relative, window[i], window[j], travelled[i], travelled[j], 9.0)
+    assert select_loops(*args).reasons == ["drift", "drift"]
+    nodes = shrunk[::10]
+    sigmas = torch.full((39, 7), 1e-3, dtype=torch.float64)
+    sure = ChainUncertainty.from_edges(sigmas, _sim_parts(nodes)[0], nodes[1:, :3, 3])
+    assert select_loops(*args, sure, torch.zeros(2)).reasons == ["drift", "drift"]
+    sigmas[19, 6] = 1.0  # the edge into window 20, where the scale was lost
+    unsure = ChainUncertainty.from_edges(sigmas, _sim_parts(nodes)[0], nodes[1:, :3, 3])
+    assert select_loops(*args, unsure, torch.zeros(2)).reasons == ["accepted", "accepted"]
 
 
 # ---------------------------------------------------------------------- KITTI 09 oracle
@@ -219,16 +347,17 @@ def check_kitti(seed: int, wrong_fraction: float, depth: bool) -> dict[str, floa
     graph, mixed = graph_with(true + wrong)
     assert [lp.accepted for lp in graph.loops] == [True] * len(true) + [False] * len(wrong)
     result = {"plain": ate(gt, plain), "loops": ate(gt, closed), "wrong": ate(gt, mixed)}
-    assert result["loops"] < result["plain"] / 3, result
-    assert result["wrong"] < result["plain"] / 2, result
+    assert result["loops"] < result["plain"] / 5, result
+    assert result["wrong"] == pytest.approx(result["loops"], rel=1e-6), result
     return result
 
 
 @pytest.mark.kitti
 @pytest.mark.skipif(not KITTI_09.is_file(), reason=f"KITTI 09 ground truth not found at {KITTI_09}")
 def test_kitti09_oracle_loop_closure():
-    """Seed 0 of the noise model: chaining drifts to ~74 m ATE; the true loops bring it below a third,
-    and with 10 % wrong loops mixed in (all rejected) still below a half."""
+    """Seed 0 of the noise model: chaining drifts to ~74 m ATE; the true loops (the revisit of the
+    start at the end, 0.1 deg / 5 cm noise) cut it more than 5x, and with 10 % wrong loops mixed in
+    every wrong one is refused, so the result is the same."""
     check_kitti(0, 0.1, depth=False)
 
 
@@ -287,6 +416,11 @@ def test_pose_graph_bad_input():
         PoseGraph().add_window(list(range(10)), poses, torch.ones(10, 4, 5))
     with pytest.raises(ConfigError, match="loop_kernel must be one of"):
         PoseGraph(loop_kernel="tukey")
+    for name in ("information", "init", "group"):
+        with pytest.raises(ConfigError, match=f"{name} must be one of"):
+            PoseGraph(**{name: "best"})
+    with pytest.raises(ConfigError, match="min_support must be an integer"):
+        PoseGraph(min_support=2.5)
     with pytest.raises(ConfigError, match="max_drift must be a positive number"):
         PoseGraph(max_drift=0)
     with pytest.raises(DataError, match="no windows"):

@@ -93,8 +93,10 @@ class OverlapFit:
     ``frames``: shared frames used; ``points``: correspondences (pixels for depth fits, frames for pose
     fits); ``rot_rms`` (radians: the shared frames' rotations) and ``rms`` (the RMS point residual of
     a Sim(3) depth fit, else the shared camera centres' RMS residual; in ``prev``'s units) measure how
-    well the two windows agree after the fit; ``scale_fitted``: False when the scale was not measured
-    but set to 1 (``align="none"``, or too few valid pixels).
+    well the two windows agree after the fit; ``centre_rms``: the shared camera centres' RMS residual
+    in ``prev``'s units, whatever the fit (NaN when not computed); ``scale_fitted``: False when the
+    scale was not measured but set to 1 (``align="none"``, or too few valid pixels); ``scale_from``:
+    ``"depth"`` (depth ratio or point fit), ``"poses"`` (camera centres) or ``"none"``.
     """
 
     transform: Similarity
@@ -103,6 +105,8 @@ class OverlapFit:
     rot_rms: float
     rms: float
     scale_fitted: bool = True
+    centre_rms: float = math.nan
+    scale_from: str = "depth"
 
 
 def _valid_pixels(
@@ -195,13 +199,13 @@ def fit_overlap(
                 stacklevel=3,
             )
         fit = _from_anchor(P_prev, P_cur, one)
-        return OverlapFit(
-            fit, len(shared), count, *_pose_agreement(prev, cur, shared, fit), scale_fitted=False
-        )
+        rot, centres = _pose_agreement(prev, cur, shared, fit)
+        return OverlapFit(fit, len(shared), count, rot, centres, False, centres, "none")
     scale = _depth_ratio(prev, cur, pixels)
     if align == "depth":
         fit = _from_anchor(P_prev, P_cur, scale)
-        return OverlapFit(fit, len(shared), count, *_pose_agreement(prev, cur, shared, fit))
+        rot, centres = _pose_agreement(prev, cur, shared, fit)
+        return OverlapFit(fit, len(shared), count, rot, centres, centre_rms=centres)
     src, dst, weights = [], [], []
     stride = max(1, count // max_points)
     for f, idx, w in pixels:
@@ -216,16 +220,18 @@ def fit_overlap(
     residual = (dst - fit.apply_points(src)).norm(dim=-1)
     inlier = residual <= 4.685 * 1.4826 * residual.median()
     mse = (residual[inlier].square() * w[inlier]).sum() / w[inlier].sum().clamp_min(1e-300)
-    rot, _ = _pose_agreement(prev, cur, shared, fit)
-    return OverlapFit(fit, len(shared), len(src), rot, math.sqrt(float(mse)))
+    rot, centres = _pose_agreement(prev, cur, shared, fit)
+    return OverlapFit(fit, len(shared), len(src), rot, math.sqrt(float(mse)), centre_rms=centres)
 
 
 def fit_overlap_poses(prev: WindowGeometry, cur: WindowGeometry, *, label: str = "window") -> OverlapFit:
     """Similarity mapping window ``cur``'s coordinates into window ``prev``'s from the shared frames' poses.
 
-    Rotation: the chordal mean of ``R_prev R_cur^T`` over the shared frames; scale: least squares of the
-    centred camera positions after that rotation; translation: the centroids. Needs at least two shared
-    frames whose camera centres differ (a camera standing still fixes no scale: :class:`DataError`).
+    Rotation: the chordal mean of ``R_prev R_cur^T`` over the shared frames; scale: the ratio of the
+    centred camera positions' RMS spreads (Horn's symmetric scale: positive, and unbiased when both
+    windows are noisy, where least squares shrinks towards 0 and can turn negative when the camera
+    barely moves); translation: the centroids. Needs at least two shared frames whose camera centres
+    differ (all on one point fixes no scale: :class:`DataError`).
     """
     shared = [f for f in cur.frame_ids if f in prev.index]
     if len(shared) < 2:
@@ -244,9 +250,10 @@ def fit_overlap_poses(prev: WindowGeometry, cur: WindowGeometry, *, label: str =
             f"{label}: the {len(shared)} shared frames have (almost) one camera centre, so their poses fix"
             " no scale; give depth or more overlap"
         )
-    s = (p0 * c0).sum() / c0.square().sum()
+    s = spread_p / spread_c
     fit = Similarity(s, R, p.mean(0) - s * (R @ c.mean(0)))
-    return OverlapFit(fit, len(shared), len(shared), *_pose_agreement(prev, cur, shared, fit))
+    rot, centres = _pose_agreement(prev, cur, shared, fit)
+    return OverlapFit(fit, len(shared), len(shared), rot, centres, True, centres, "poses")
 
 
 class TrajectoryChainer:

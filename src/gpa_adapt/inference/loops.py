@@ -159,9 +159,10 @@ def _left_between(descriptors: Tensor, mean: Tensor, a: int, b: int, threshold: 
 class LoopCheck:
     """The verdict on one candidate: ``accepted``, ``agreement`` (fraction), agreeing ``points``, the
     loop's ``relative`` Sim(3) ``(4, 4)`` (camera ``j`` into camera ``i``, home-window units) and its
-    ``weight`` for :meth:`PoseGraph.add_loop` (the agreement: a loop window is one network prediction
-    like any window, so a fully agreeing loop is as reliable as a typical overlap), or why it was
-    refused (``reason``)."""
+    ``weight`` for :meth:`PoseGraph.add_loop` (the fraction of the two frames' pixels that agree: a loop
+    window is one network prediction like any window, so a loop whose two views agree everywhere is as
+    reliable as a typical overlap, and one verified by few points, little overlap or a low agreement,
+    is worth less), or why it was refused (``reason``)."""
 
     candidate: LoopCandidate
     accepted: bool
@@ -272,4 +273,5 @@ class LoopVerifier:
         relative = torch.eye(4, dtype=torch.float64)
         relative[:3, :3] = T[:3, :3] * (to_i / to_j)
         relative[:3, 3] = T[:3, 3] * to_i
-        return LoopCheck(candidate, True, agreement, points, relative, agreement, "verified")
+        pixels = 2 * depth.shape[-1] * depth.shape[-2]
+        return LoopCheck(candidate, True, agreement, points, relative, min(1.0, points / pixels), "verified")

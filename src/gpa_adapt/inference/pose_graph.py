@@ -3,17 +3,20 @@
 Nodes are windows: ``X_k`` maps window ``k``'s coordinates into the world (window 0's frame). Overlap
 edges tie consecutive windows through their shared frames (with depth: the chainer's robust Sim(3),
 :func:`~gpa_adapt.inference.chaining.fit_overlap`; without: the shared frames' poses, at least two,
-:func:`~gpa_adapt.inference.chaining.fit_overlap_poses`), with ``sigma = max(residual, min_sigma) /
-sqrt(shared frames)`` from the fit (RMS rotation disagreement in radians; RMS point or position
-residual over the window's unit, its median depth or camera spread, for translation and log-scale).
-Loop edges (:meth:`PoseGraph.add_loop`) join the two frames' home windows (the first window holding
-each frame) with the median overlap information times ``weight``.
+:func:`~gpa_adapt.inference.chaining.fit_overlap_poses`). Their sigmas come from a per-step noise
+model pooled over the sequence (:mod:`gpa_adapt.inference.graph_information`): an edge is as
+uncertain as the walk from each window's first frame to the shared frames, and its scale as the way
+it was fixed (camera centres that barely move fix none). Loop edges (:meth:`PoseGraph.add_loop`) join
+the two frames' home windows (the first window holding each frame) and carry those windows' walks
+to the frames plus a typical overlap edge's error over ``weight``.
 
-:meth:`PoseGraph.optimize` (1) rejects wrong loops on the odometry-only (chained) solution by a drift
-test, pairwise consistency and support (:mod:`gpa_adapt.inference.loop_selection`), (2) solves the
-graph with gtsam, loop edges under a robust kernel (:mod:`gpa_adapt.inference.graph_solver`, which
-also says why gtsam), (3) fuses the overlap: a frame held by several windows gets the chordal mean of
-their rotations and the mean of their positions, re-anchored so that the first frame is the world.
+:meth:`PoseGraph.optimize` (:mod:`gpa_adapt.inference.graph_closure`) (1) rejects wrong loops on the
+odometry-only (chained) solution by a drift test, pairwise consistency, support and conflicts
+(:mod:`gpa_adapt.inference.loop_selection`), (2) solves the graph with gtsam from a staged initial
+guess, Gaussian (:mod:`gpa_adapt.inference.graph_solver`, which also says why gtsam), (3) drops
+loops the solved graph cannot fit and solves again, (4) fuses the overlap: a frame held by several
+windows gets the chordal mean of their rotations and the mean of their positions, re-anchored so that
+the first frame is the world.
 """
 
 from __future__ import annotations
@@ -29,14 +32,16 @@ from gpa_adapt.errors import ConfigError, DataError
 from gpa_adapt.geometry.se3 import orthonormalize_rotation
 from gpa_adapt.geometry.sim3 import Similarity
 from gpa_adapt.inference.chaining import CHAIN_ALIGNS, WindowGeometry, fit_overlap, fit_overlap_poses
-from gpa_adapt.inference.graph_solver import GraphEdge, solve_graph, whitened_residual
-from gpa_adapt.inference.loop_selection import _sim_inverse, _sim_parts, select_loops
+from gpa_adapt.inference.graph_closure import GraphSettings, close_loops, loop_input
+from gpa_adapt.inference.graph_information import EDGE_RECORD, edge_record
+from gpa_adapt.inference.graph_solver import SOLVER_KERNELS
+from gpa_adapt.inference.loop_selection import _sim_parts
 from gpa_adapt.inference.store import RowStore
 from gpa_adapt.inference.types import LoopEdge
 
 __all__ = ["LOOP_KERNELS", "PoseGraph"]
 
-LOOP_KERNELS = ("huber", "cauchy")
+LOOP_KERNELS = SOLVER_KERNELS
 
 
 @dataclass
@@ -67,17 +72,23 @@ class PoseGraph:
     Args:
         align: how consecutive windows with depth are fitted (see
             :mod:`gpa_adapt.inference.chaining`; ``"sim3"`` default).
-        loop_kernel: robust kernel on loop edges, ``"huber"`` (default) or ``"cauchy"``.
-        kernel_width: kernel threshold on an edge's whitened 7-vector norm (3.75 = sqrt of the 95 %
-            quantile of chi-square with 7 degrees of freedom: a loop as noisy as its information says is
-            left alone; a narrower kernel down-weights good loops until the odometry wins).
-        max_drift: the largest drift, as a fraction of the distance travelled, that a loop may
-            correct, and the tolerance of the pairwise consistency test.
-        min_support, support_radius: a loop needs this many consistent loops (itself included) with
-            both ends within ``support_radius`` window lengths of its own
-            (:mod:`gpa_adapt.inference.loop_selection`); ``min_support=1`` accepts lone loops.
-        min_sigma: floor of the unit-free residuals an edge's information is computed from (a perfect
-            fit would otherwise get infinite weight).
+        information: edge sigmas, ``"walk"`` (default: the per-step noise model of
+            :mod:`~gpa_adapt.inference.graph_information`) or ``"residual"`` (each fit's own residual).
+        group: ``"sim3"`` (default) or ``"se3"`` (a rigid graph, every window's scale held where the
+            initial guess puts it; for comparison).
+        init: ``"staged"`` (default: rotations, scales, then translations, each convex) or ``"chain"``
+            (Levenberg-Marquardt from the chained trajectory) (:mod:`~gpa_adapt.inference.graph_solver`).
+        loop_kernel: ``"none"`` (default: Gaussian loop edges), ``"huber"`` or ``"cauchy"``, with threshold
+            ``kernel_width`` on an edge's whitened 7-vector norm.
+        rescale: variance-component rescaling of both edge classes before a second solve.
+        tolerance, max_drift, min_support, support_radius: loop selection
+            (:mod:`gpa_adapt.inference.loop_selection`): pairwise consistency within ``tolerance`` of the
+            distance between loop ends, support by ``min_support`` consistent loops (itself included)
+            within ``support_radius`` windows (``1`` accepts lone loops), and a correction of at most
+            ``max_drift`` of the distance travelled (None: no drift test).
+        residual_gate: after the solve, loops whose whitened residual exceeds this are dropped and the
+            graph solved again (None: keep every selected loop) (:mod:`~gpa_adapt.inference.graph_closure`).
+        min_sigma: floor of every sigma (a perfect fit would otherwise get infinite weight).
         conf_quantile, max_points, min_points, irls_iters: passed to the depth fit.
         max_iterations: Levenberg-Marquardt iterations per solve.
     """
@@ -86,11 +97,17 @@ class PoseGraph:
         self,
         align: str = "sim3",
         *,
-        loop_kernel: str = "huber",
+        information: str = "walk",
+        group: str = "sim3",
+        init: str = "staged",
+        loop_kernel: str = "none",
         kernel_width: float = 3.75,
-        max_drift: float = 0.5,
+        rescale: bool = False,
+        tolerance: float = 0.2,
+        max_drift: float | None = 0.5,
         min_support: int = 2,
         support_radius: float = 8.0,
+        residual_gate: float | None = 5.0,
         min_sigma: float = 1e-3,
         conf_quantile: float = 0.25,
         max_points: int = 50_000,
@@ -100,22 +117,22 @@ class PoseGraph:
     ) -> None:
         if align not in CHAIN_ALIGNS:
             raise ConfigError(f"PoseGraph align must be one of {CHAIN_ALIGNS}, got {align!r}")
-        if loop_kernel not in LOOP_KERNELS:
-            raise ConfigError(f"PoseGraph loop_kernel must be one of {LOOP_KERNELS}, got {loop_kernel!r}")
-        numbers = {"kernel_width": kernel_width, "max_drift": max_drift, "min_sigma": min_sigma,
-                   "support_radius": support_radius, "min_support": min_support}  # fmt: skip
-        for name, value in numbers.items():
-            if isinstance(value, bool) or not (isinstance(value, int | float) and 0 < value < math.inf):
-                raise ConfigError(f"PoseGraph {name} must be a positive number, got {value!r}")
-        if not isinstance(min_support, int):
-            raise ConfigError(f"PoseGraph min_support must be an integer, got {min_support!r}")
-        self.align, self.loop_kernel, self.kernel_width = align, loop_kernel, float(kernel_width)
-        self.max_drift, self.min_sigma, self.max_iterations = (
-            float(max_drift),
-            float(min_sigma),
-            max_iterations,
+        self.align = align
+        self.settings = GraphSettings(
+            information=information,
+            group=group,
+            init=init,
+            loop_kernel=loop_kernel,
+            kernel_width=kernel_width,
+            rescale=rescale,
+            tolerance=tolerance,
+            max_drift=max_drift,
+            min_support=min_support,
+            support_radius=support_radius,
+            residual_gate=residual_gate,
+            min_sigma=min_sigma,
+            max_iterations=max_iterations,
         )
-        self.min_support, self.support_radius = min_support, float(support_radius)
         self.fit_options = {
             "conf_quantile": conf_quantile,
             "max_points": max_points,
@@ -125,12 +142,13 @@ class PoseGraph:
         self._nodes: list[_Node] = []
         # long-lived per-window state lives in chunked stores (see gpa_adapt.inference.store)
         self._poses, self._edge_Z, self._edge_sigmas = RowStore((4, 4)), RowStore((4, 4)), RowStore((7,))
+        self._edge_records = RowStore((EDGE_RECORD,))
         self._home: dict[int, tuple[int, int]] = {}
         self._rows: list[tuple[int, int, int]] = []  # (frame, window, row) for every frame of every window
         self._prev: WindowGeometry | None = None
         self._depth_scale: dict[int, float] = {}
         self.loops: list[LoopEdge] = []
-        self._to_world: list[Similarity] | None = None
+        self._to_world: tuple[Tensor, Tensor, Tensor] | None = None
         self.stats: dict[str, Any] = {}
 
     # ------------------------------------------------------------------ building
@@ -204,11 +222,25 @@ class PoseGraph:
             prev_length = self._nodes[-1].length
             Z = _rescale(fit.transform.matrix(), prev_length, length)
             root_n = math.sqrt(fit.frames)
-            rot = max(fit.rot_rms, self.min_sigma) / root_n
-            rel = max(fit.rms / prev_length, self.min_sigma) / root_n
+            floor = self.settings.min_sigma
+            rot = max(fit.rot_rms, floor) / root_n
+            rel = max(fit.rms / prev_length, floor) / root_n
             scale_sigma = rel if fit.scale_fitted else 1.0  # a scale set to 1 says nothing about scale
             self._edge_Z.append(Z)
             self._edge_sigmas.append(torch.tensor([rot] * 3 + [rel] * 3 + [scale_sigma], dtype=torch.float64))
+            prev_rows = [self._prev.index[f] for f in shared]
+            cur_rows = [current.index[f] for f in shared]
+            record = edge_record(
+                fit.rot_rms,
+                fit.centre_rms / prev_length,
+                fit.rms / prev_length,
+                fit.scale_from if fit.scale_fitted else "none",
+                prev_rows,
+                cur_rows,
+                self._prev.poses[prev_rows, :3, 3] / prev_length,
+                current.poses[cur_rows, :3, 3] / length,
+            )
+            self._edge_records.append(record)
         normalised = current.poses.clone()
         normalised[:, :3, 3] /= length
         self._nodes.append(_Node(ids, self._poses.append(normalised), length))
@@ -269,101 +301,68 @@ class PoseGraph:
 
     # ------------------------------------------------------------------ solving
 
-    def _pose(self, k: int, row: int) -> Tensor:
-        return self._poses[self._nodes[k].offset + row]
-
-    def _overlap_edges(self) -> list[GraphEdge]:
-        Z, sigmas = self._edge_Z.all(), self._edge_sigmas.all()
-        return [GraphEdge(k, k + 1, Z[k], sigmas[k]) for k in range(len(self._edge_Z))]
-
-    def _loop_edge(self, loop: LoopEdge) -> GraphEdge:
-        (a, ra), (b, rb) = self._home[loop.i], self._home[loop.j]
-        R = _rescale(loop.relative, self._nodes[a].length, self._nodes[b].length)
-        Z = self._pose(a, ra) @ R @ _sim_inverse(self._pose(b, rb))
-        base = self._edge_sigmas.all().median(0).values
-        base[6] = base[3]  # a loop measures scale as well as translation
-        return GraphEdge(a, b, Z, base / math.sqrt(loop.weight))
-
     def _chain(self) -> list[Tensor]:
         X = [torch.eye(4, dtype=torch.float64)]
-        for edge in self._overlap_edges():
-            X.append(X[edge.a] @ edge.Z)
+        for Z in self._edge_Z.all():
+            X.append(X[-1] @ Z)
         return X
 
-    def _frame_sims(self, X: list[Tensor], frames: list[int]) -> Tensor:
-        """``(F, 4, 4)`` camera-to-world Sim(3) of ``frames`` from their home windows."""
-        home = [self._home[f] for f in frames]
-        rows = torch.tensor([self._nodes[k].offset + row for k, row in home], dtype=torch.int64)
-        return torch.stack([X[k] for k, _ in home]) @ self._poses.take(rows)
-
-    def _select_loops(self, X: list[Tensor]) -> list[int]:
-        """Indices of the loops kept by :func:`~gpa_adapt.inference.loop_selection.select_loops`."""
-        order = sorted(self._home)
-        where = {f: n for n, f in enumerate(order)}
-        pos = self._frame_sims(X, order)[:, :3, 3]
-        travelled = torch.cat([pos.new_zeros(1), (pos[1:] - pos[:-1]).norm(dim=-1).cumsum(0)])
-        firsts = torch.tensor([where[n.frame_ids[0]] for n in self._nodes])
-        lasts = torch.tensor([where[n.frame_ids[-1]] for n in self._nodes])
-        rel = torch.stack(
-            [
-                _rescale(
-                    lp.relative,
-                    self._nodes[self._home[lp.i][0]].length,
-                    self._nodes[self._home[lp.j][0]].length,
-                )
-                for lp in self.loops
-            ]
-        )
-        selection = select_loops(
-            self._frame_sims(X, [lp.i for lp in self.loops]),
-            self._frame_sims(X, [lp.j for lp in self.loops]),
-            rel,
-            travelled[torch.tensor([where[lp.i] for lp in self.loops])],
-            travelled[torch.tensor([where[lp.j] for lp in self.loops])],
-            float((travelled[lasts] - travelled[firsts]).median()),
-            max_drift=self.max_drift,
-            min_support=self.min_support,
-            support_radius=self.support_radius,
-        )
-        for loop, reason, correction in zip(self.loops, selection.reasons, selection.correction.tolist()):
-            loop.correction = correction
-            if reason != "accepted":
-                loop.accepted, loop.reason = False, reason
-        return selection.accepted
+    def _home_poses(self, frames: list[int]) -> Tensor:
+        """``(F, 4, 4)`` normalised poses of ``frames`` in their home windows."""
+        rows = [self._nodes[k].offset + row for k, row in (self._home[f] for f in frames)]
+        return self._poses.take(torch.tensor(rows, dtype=torch.int64))
 
     def optimize(self) -> Tensor:
         """Solve the graph; returns ``(N, 4, 4)`` float64 SE(3) camera-to-world poses of :attr:`frame_ids`.
 
-        The world is the camera of the first frame, in the units of the first window's poses.
+        The world is the camera of the first frame, in the units of the first window's poses. Each loop's
+        verdict lands in :attr:`loops` (``accepted``, ``reason``, ``residual``, ``correction``) and the
+        solve's numbers in :attr:`stats`.
         """
         if not self._nodes:
             raise DataError("the pose graph has no windows; add_window() first")
         X0 = self._chain()
-        for loop in self.loops:
-            loop.accepted, loop.reason, loop.residual = None, "", math.nan
-        selected = self._select_loops(X0) if self.loops else []
-        loop_edges = [self._loop_edge(self.loops[n]) for n in selected]
-
-        X, odometry_factor, inflation = solve_graph(
+        order = sorted(self._home)
+        where = {f: n for n, f in enumerate(order)}
+        nodes = torch.stack(X0)
+        pos = (nodes[[self._home[f][0] for f in order]] @ self._home_poses(order))[:, :3, 3]
+        travelled = torch.cat([pos.new_zeros(1), (pos[1:] - pos[:-1]).norm(dim=-1).cumsum(0)])
+        firsts = torch.tensor([where[n.frame_ids[0]] for n in self._nodes])
+        lasts = torch.tensor([where[n.frame_ids[-1]] for n in self._nodes])
+        window_path = float((travelled[lasts] - travelled[firsts]).median())
+        loops = None
+        if self.loops:
+            loops = loop_input(
+                torch.stack([lp.relative for lp in self.loops]),
+                [self._home[lp.i] for lp in self.loops],
+                [self._home[lp.j] for lp in self.loops],
+                torch.tensor([n.length for n in self._nodes], dtype=torch.float64),
+                self._home_poses([lp.i for lp in self.loops]),
+                self._home_poses([lp.j for lp in self.loops]),
+                torch.tensor([lp.weight for lp in self.loops], dtype=torch.float64),
+                (
+                    travelled[torch.tensor([where[lp.i] for lp in self.loops])],
+                    travelled[torch.tensor([where[lp.j] for lp in self.loops])],
+                ),
+                X0,
+            )
+        result = close_loops(
             X0,
-            self._overlap_edges(),
-            loop_edges,
-            kernel=self.loop_kernel,
-            width=self.kernel_width,
-            max_iterations=self.max_iterations,
+            self._edge_Z.all(),
+            self._edge_sigmas.all(),
+            self._edge_records.all(),
+            loops,
+            window_path,
+            self.settings,
+            self._nodes[0].length,
         )
-        for n, edge in zip(selected, loop_edges):
-            self.loops[n].accepted, self.loops[n].reason = True, "accepted"
-            self.loops[n].residual = whitened_residual(edge, X, inflation)
-        for loop in self.loops:
-            if not loop.accepted:
-                loop.residual = whitened_residual(self._loop_edge(loop), X, inflation)
-        self.stats = {
-            "loops_accepted": len(selected),
-            "overlap_sigma_factor": odometry_factor,
-            "loop_sigma_factor": inflation,
-        }
-        return self._fuse(X)
+        for n, loop in enumerate(self.loops):
+            loop.reason = result.reasons[n]
+            loop.accepted = loop.reason == "accepted"
+            loop.residual = float(result.residuals[n])
+            loop.correction = float(result.corrections[n])
+        self.stats = result.stats
+        return self._fuse(result.nodes)
 
     def _fuse(self, X: list[Tensor]) -> Tensor:
         """Average each frame over the windows holding it; anchor on the first frame; window-0 units."""
@@ -386,15 +385,16 @@ class PoseGraph:
         out[:, :3, :3] = R0.T @ R_all
         out[:, :3, 3] = ((positions - t0) @ R0) * unit
         out[first] = torch.eye(4, dtype=torch.float64)
-        to_anchor = Similarity(torch.tensor(unit, dtype=torch.float64), R0.T, -(R0.T @ t0) * unit)
-        self._to_world = []
-        for k, node in enumerate(self._nodes):
-            s, R, t = _sim_parts(X[k])
-            self._to_world.append(to_anchor.compose(Similarity(s / node.length, R, t)))
+        # window k's own coordinates -> output world: the anchor (x -> unit R0^T (x - t0)) after X_k,
+        # after dividing by the window's length; kept as (s, R, t) rows, a Similarity on request
+        s, R, t = _sim_parts(torch.stack(X))
+        lengths = torch.tensor([node.length for node in self._nodes], dtype=torch.float64)
+        self._to_world = (unit * s / lengths, R0.T @ R, ((t - t0) @ R0) * unit)
         return out
 
     def window_to_world(self, k: int) -> Similarity:
         """After :meth:`optimize`: the similarity from window ``k``'s own coordinates to the output world."""
         if self._to_world is None:
             raise DataError("window_to_world() needs optimize() first (and again after adding to the graph)")
-        return self._to_world[k]
+        s, R, t = self._to_world
+        return Similarity(s[k], R[k], t[k])

@@ -82,10 +82,11 @@ class LoopEdge:
     ``relative``: ``(4, 4)`` Sim(3) ``[s R | t]`` mapping camera-``j`` points into camera ``i``, each
     camera in the units of its home window (the first window added that holds the frame). After
     ``optimize()``: ``accepted``; ``reason``: ``"accepted"``, ``"drift"`` (asks for more correction than
-    ``max_drift`` allows), ``"unsupported"`` (no consistent loop nearby) or ``"inconsistent"`` (outside
-    the largest set of mutually consistent loops); ``residual``: whitened residual norm in the
-    optimised graph (loop sigmas, after the robust rescaling); ``correction``: how far it would move
-    frame ``j`` from the chained estimate, as a fraction of the distance travelled between the frames.
+    ``max_drift`` and the odometry's uncertainty allow), ``"unsupported"`` (no consistent loop nearby),
+    ``"inconsistent"`` (disagrees with nearby loops that others agree with) or ``"residual"`` (the
+    solved graph could not fit it); ``residual``: whitened residual norm in the optimised graph (its
+    own sigmas); ``correction``: how far it would move frame ``j`` from the chained estimate, as a
+    fraction of the distance travelled between the frames.
     """
 
     i: int
