@@ -8,7 +8,9 @@ revisits (one per 25 frames of revisit, like VGGT-Long's NMS, with noise) plus 1
 joining places more than 200 m apart. Measured in this process, on the same windows: chaining alone
 (``chain_windows``, the depth Sim(3) between consecutive windows), then the pose graph: building it
 (``add_window``: the same depth fits) and ``optimize`` (loop selection, staged initial guess,
-Levenberg-Marquardt, residual gate) with and without loops; ``solve_s`` is ``optimize`` alone.
+Levenberg-Marquardt, residual gate) with and without loops; ``solve_s`` is ``optimize`` alone, wall
+clock, and ``solve_cpu_s`` the CPU time it took (all threads: on a machine shared with other jobs the
+wall clock also counts the time others had the cores).
 
 ``--ablate``: the accuracy of loop closure on the oracle, ATE without loops over ATE with them, for
 the graph with each ingredient switched on or off in turn and two plain Gaussian graphs (every loop
@@ -131,6 +133,13 @@ def timed(fn):
     return out, time.perf_counter() - start
 
 
+def cpu_timed(fn):
+    """``fn()``, its wall seconds and this process's CPU seconds (all threads; robust to other jobs)."""
+    wall, cpu = time.perf_counter(), time.process_time()
+    out = fn()
+    return out, time.perf_counter() - wall, time.process_time() - cpu
+
+
 def large_graph(frames: int, seed: int = 0) -> list[dict]:
     from gpa_adapt.inference import WindowPrediction, chain_windows
 
@@ -146,13 +155,14 @@ def large_graph(frames: int, seed: int = 0) -> list[dict]:
     rows = [{"case": "chaining alone (depth Sim(3))", "total_s": t_chain, "ate_m": ate(gt, chained)}]
     for name, loops in (("no loops", []), ("true loops", true), ("true + 10 % wrong", true + wrong)):
         graph, t_build = timed(lambda loops=loops: build_graph(windows, loops, depth=True))
-        poses, t_solve = timed(graph.optimize)
+        poses, t_solve, cpu_solve = cpu_timed(graph.optimize)
         accepted = sum(bool(lp.accepted) for lp in graph.loops)
         rows.append(
             {
                 "case": f"pose graph, {name}",
                 "total_s": t_build + t_solve,
                 "solve_s": t_solve,
+                "solve_cpu_s": cpu_solve,
                 "ate_m": ate(gt, poses),
                 "loops": f"{accepted}/{len(loops)} accepted",
             }

@@ -296,8 +296,8 @@ def test_select_loops_trust_an_uncertain_chain_less():
     """A straight road whose chain shrank 10x after frame 200 (pose-only windows through a stop fix no
     scale): two consistent true loops from before the stop to after it ask to move camera 250 by 45 m
     over the 55.5 m the shrunk chain travelled, beyond the distance prior (0.5 of 55.5 + 2 x 9 m). With
-    the chain's uncertainty, where the stop's edges carry a log-scale sigma of 1, they are accepted;
-    a chain that claims to be sure of its scale still refuses them."""
+    the chain's uncertainty, where the three edges of the stop carry a log-scale sigma of 1 (no scale),
+    they are accepted; a chain that claims to be sure of its scale still refuses them."""
     C = straight(400)
     shrunk = C.clone()
     shrunk[200:, 2, 3] = 200 + (shrunk[200:, 2, 3] - 200) / 10
@@ -312,7 +312,7 @@ def test_select_loops_trust_an_uncertain_chain_less():
     sigmas = torch.full((39, 7), 1e-3, dtype=torch.float64)
     sure = ChainUncertainty.from_edges(sigmas, _sim_parts(nodes)[0], nodes[1:, :3, 3])
     assert select_loops(*args, sure, torch.zeros(2)).reasons == ["drift", "drift"]
-    sigmas[19, 6] = 1.0  # the edge into window 20, where the scale was lost
+    sigmas[17:20, 6] = 1.0  # the edges into windows 18..20, standing still: no scale
     unsure = ChainUncertainty.from_edges(sigmas, _sim_parts(nodes)[0], nodes[1:, :3, 3])
     assert select_loops(*args, unsure, torch.zeros(2)).reasons == ["accepted", "accepted"]
 

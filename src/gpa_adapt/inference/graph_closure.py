@@ -10,9 +10,9 @@ bookkeeping of windows and frames:
 3. the graph is solved (:mod:`~gpa_adapt.inference.graph_solver`: staged initial guess, Gaussian
    Levenberg-Marquardt unless a kernel or rescaling is asked for);
 4. **residual gate**: a loop the solved graph cannot fit (whitened residual above ``residual_gate``
-   times the larger of 1 and the median residual of the loops, or of the overlap edges, over that of a
-   7-dimensional standard normal: relative to what the right edges show, since a systematic drift
-   leaves every edge above its own sigmas) is dropped and the graph solved again, the worst first,
+   times the larger of 1 and the loops' median residual over that of a 7-dimensional standard normal:
+   relative to what the right loops show, since a systematic drift leaves every loop above its own
+   sigmas) is dropped and the graph solved again, the worst first,
    until every loop left fits; a loop whose support (step 2) was only dropped loops goes with them.
    The selection only compares loops near each other; this catches what contradicts the rest of the
    map. With right loops nothing is dropped, so the solve stays the Gaussian one.
@@ -196,12 +196,9 @@ def close_loops(
     rounds = 0
     while settings.residual_gate is not None and kept:
         r = whitened_residuals([every[n] for n in kept], X, loop_factor)
-        # in the edges' own sigmas, or relative to the typical residual of the loops or of the overlap
-        # edges where the drift is larger than the sigmas say (a systematic error)
-        typical = max(
-            float(r.quantile(0.5)), float(whitened_residuals(odometry, X, odometry_factor).quantile(0.5))
-        )
-        gate = settings.residual_gate * max(1.0, typical / MEDIAN_CHI_7)
+        # in the loops' own sigmas, or relative to their typical residual where the drift is larger than
+        # the sigmas say (a systematic error leaves every loop above its own sigmas)
+        gate = settings.residual_gate * max(1.0, float(r.quantile(0.5)) / MEDIAN_CHI_7)
         worst = float(r.max())
         if worst <= gate:
             break

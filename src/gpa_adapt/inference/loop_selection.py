@@ -4,7 +4,7 @@ All tests run on the odometry-only (chained) solution, before any loop touches t
 is the larger of two: a distance prior (a fraction of the distance travelled, as visual odometry
 drifts with distance: the KITTI ``t_rel`` metric) and the odometry's own uncertainty, propagated
 from the overlap edges' sigmas along the chain (:class:`ChainUncertainty`: ``sigmas`` standard
-deviations). The second matters where the odometry knows it is lost: pose-only windows through a
+deviations for pairs of loops, one fewer for a single loop's drift test). The second matters where the odometry knows it is lost: pose-only windows through a
 stop fix no scale, the chain after it can be off by a large factor, and a true loop across it asks
 for a correction far beyond any distance prior that is still tight enough to be useful elsewhere.
 
@@ -168,9 +168,9 @@ def select_loops(
         kept = torch.arange(count)
     else:
         bound = max_drift * (travelled + 2 * window_path)
-        if uncertainty is not None:
+        if uncertainty is not None:  # one fewer sigma: a single loop has no other loop to check it
             bound = torch.maximum(
-                bound, uncertainty.bound(window_i, window_j, camera_j[:, :3, 3], own, sigmas)
+                bound, uncertainty.bound(window_i, window_j, camera_j[:, :3, 3], own, sigmas - 1)
             )
         kept = torch.nonzero(correction <= bound)[:, 0]
     # camera j_b through loop a and the odometry j_a -> j_b, against loop b's own prediction
