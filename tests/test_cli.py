@@ -35,6 +35,7 @@ def test_fit_writes_the_run_folder(tiny_run):
         "adapted.safetensors",
         "checkpoints/last.ckpt",
         "logs/metrics.csv",
+        "report.html",
     ):
         assert (tiny_run / name).is_file(), name
     summary = json.loads((tiny_run / "summary.json").read_text())
@@ -224,7 +225,7 @@ def test_synth_writes_a_kitti_sequence_that_opens(tmp_path, capsys):
     sequence = open_sequence(f"kitti:{tmp_path / 'sequences' / '00'}")
     assert len(sequence) == 3 and tuple(sequence.frame(0).shape) == (3, 28, 56)  # --size is HxW
     assert sequence.gt_poses is not None
-    from gpa_adapt.cli import SYNTH_ROUTES
+    from gpa_adapt.commands.synth import SYNTH_ROUTES
     from gpa_adapt.synth import ROUTES
 
     assert SYNTH_ROUTES == ROUTES

@@ -4,7 +4,8 @@ A sequence is an ordered list of frames from one camera with fixed intrinsics: `
 ``seq.frame(i)`` a ``(3, H, W)`` float RGB tensor in ``[0, 1]``, ``seq.K`` the ``(3, 3)`` intrinsics of
 those frames, ``seq.timestamps`` ``(N,)`` float64 seconds, ``seq.gt_poses`` ``(N, 4, 4)`` float64
 camera-to-world or None, and ``seq.name``. File-backed sequences may also offer the fast path of
-:class:`ArrayFrameSequence`. Each on-disk layout is one small class registered with
+:class:`ArrayFrameSequence`, and sequences with ground-truth depth a ``gt_depth(i)`` method
+(:mod:`gpa_adapt.data.gt_depth`). Each on-disk layout is one small class registered with
 :func:`register_layout`; :func:`open_sequence` picks the layout (detected or named) and opens it.
 """
 
@@ -27,7 +28,6 @@ __all__ = [
     "ArrayFrameSequence",
     "FrameSequence",
     "Layout",
-    "Sequence",
     "SequenceSpec",
     "detect_layout",
     "list_layouts",
@@ -67,9 +67,6 @@ class ArrayFrameSequence(FrameSequence, Protocol):
 
     def frame_array(self, index: int) -> np.ndarray: ...
 
-
-Sequence = FrameSequence
-"""Deprecated alias of :class:`FrameSequence` (it shadowed ``collections.abc.Sequence``)."""
 
 SequenceSpec = str | os.PathLike | FrameSequence | Mapping[str, Any]
 """What :func:`open_sequence` and the data module accept: a path or ``layout:path?k=v`` string, a
@@ -273,6 +270,8 @@ class _Truncated:
         self.name = getattr(sequence, "name", "sequence")
         if callable(getattr(sequence, "frame_array", None)):  # keep the ArrayFrameSequence fast path
             self.frame_array = sequence.frame_array
+        if callable(getattr(sequence, "gt_depth", None)):
+            self.gt_depth = sequence.gt_depth
 
     def __len__(self) -> int:
         return self._n

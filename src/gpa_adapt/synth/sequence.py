@@ -1,4 +1,4 @@
-"""The rendered sequence object; it satisfies :class:`gpa_adapt.data.sequence.Sequence`."""
+"""The rendered sequence object; it satisfies :class:`gpa_adapt.data.FrameSequence`."""
 
 from __future__ import annotations
 
@@ -49,6 +49,10 @@ class SynthSequence:
         if not -len(self) <= index < len(self):
             raise IndexError(f"frame index {index} out of range for {self.name} with {len(self)} frames")
         return self.images[index]
+
+    def gt_depth(self, index: int) -> Tensor:
+        """Exact rendered z-depth ``(H, W)`` float32 of frame ``index`` (0 on sky: no surface)."""
+        return self.depth[index]
 
     @property
     def gt_poses(self) -> Tensor:
