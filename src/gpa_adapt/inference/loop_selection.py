@@ -4,9 +4,10 @@ All tests run on the odometry-only (chained) solution, before any loop touches t
 is the larger of two: a distance prior (a fraction of the distance travelled, as visual odometry
 drifts with distance: the KITTI ``t_rel`` metric) and the odometry's own uncertainty, propagated
 from the overlap edges' sigmas along the chain (:class:`ChainUncertainty`: ``sigmas`` standard
-deviations for pairs of loops, one fewer for a single loop's drift test). The second matters where the odometry knows it is lost: pose-only windows through a
-stop fix no scale, the chain after it can be off by a large factor, and a true loop across it asks
-for a correction far beyond any distance prior that is still tight enough to be useful elsewhere.
+deviations for pairs of loops, one fewer for a single loop's drift test). The second matters where
+the odometry knows it is lost: pose-only windows through a stop fix no scale, the chain after it can
+be off by a large factor, and a true loop across it asks for a correction far beyond any distance
+prior that is still tight enough to be useful elsewhere.
 
 1. **Drift test** (``max_drift``; None leaves it out): the correction a loop asks for (how far it
    moves camera ``j`` from where the chain puts it) must be within the bound for the odometry between
