@@ -427,3 +427,18 @@ def test_pose_graph_bad_input():
         PoseGraph().optimize()
     with pytest.raises(DataError, match="needs optimize"):
         graph.window_to_world(0)
+
+
+def test_optimize_runs_single_threaded_and_restores_the_setting():
+    """The solve is many small tensor ops: one intra-op thread inside, the caller's setting after."""
+    gt = gt_trajectory(20)
+    graph = PoseGraph()
+    for ids, poses, _ in scaled_windows(gt):
+        graph.add_window(ids, poses)
+    previous = torch.get_num_threads()
+    torch.set_num_threads(2)
+    try:
+        graph.optimize()
+        assert torch.get_num_threads() == 2
+    finally:
+        torch.set_num_threads(previous)

@@ -38,6 +38,7 @@ from gpa_adapt.inference.graph_solver import SOLVER_KERNELS
 from gpa_adapt.inference.loop_selection import _sim_parts
 from gpa_adapt.inference.store import RowStore
 from gpa_adapt.inference.types import LoopEdge
+from gpa_adapt.threads import single_threaded
 
 __all__ = ["LOOP_KERNELS", "PoseGraph"]
 
@@ -321,6 +322,10 @@ class PoseGraph:
         """
         if not self._nodes:
             raise DataError("the pose graph has no windows; add_window() first")
+        with single_threaded():  # per-window and per-loop tensors: small ops
+            return self._optimize()
+
+    def _optimize(self) -> Tensor:
         X0 = self._chain()
         order = sorted(self._home)
         where = {f: n for n, f in enumerate(order)}

@@ -11,8 +11,6 @@ shifted by the knobs ``focal_scale``, ``principal_dx`` and ``principal_dy``.
 
 from __future__ import annotations
 
-from collections.abc import Iterator
-from contextlib import contextmanager
 from typing import Any
 
 import numpy as np
@@ -35,6 +33,7 @@ from gpa_adapt.synth.shading import Surface, shade_surfaces, sky_colour
 from gpa_adapt.synth.snow import Flakes, make_flakes, splat_flakes
 from gpa_adapt.synth.terrain import intersect_terrain
 from gpa_adapt.synth.world import build_world, repeat_textures
+from gpa_adapt.threads import single_threaded
 
 __all__ = ["KITTI_K", "KITTI_SIZE", "build_scene", "intrinsics_for", "render_frame", "render_sequence"]
 
@@ -229,18 +228,6 @@ def render_frame(
     return colour.clamp(0.0, 1.0).permute(2, 0, 1).contiguous(), depth, dynamic
 
 
-@contextmanager
-def _single_threaded() -> Iterator[None]:
-    """Run torch ops on one intra-op thread: rendering is many small element-wise ops, for which thread
-    hand-offs cost more than they save (orders of magnitude on a busy 2-core machine)."""
-    previous = torch.get_num_threads()
-    torch.set_num_threads(1)
-    try:
-        yield
-    finally:
-        torch.set_num_threads(previous)
-
-
 def _seed_streams(seed: int) -> list[np.random.Generator]:
     """Independent generators for path, drive, static world, agents, flakes and terrain (elevation,
     bumps); the first five are the same as before the terrain stream existed."""
@@ -315,7 +302,7 @@ def render_sequence(
         raise ConfigError(f"render_sequence size={size!r}: expected (H, W), two integers >= 8")
     if isinstance(seed, bool) or not isinstance(seed, int):
         raise ConfigError(f"render_sequence seed={seed!r}: expected an integer")
-    with _single_threaded():
+    with single_threaded():
         return _render(preset, frames, (int(size[0]), int(size[1])), seed, resolved, route)
 
 
