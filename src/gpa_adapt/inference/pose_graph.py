@@ -351,16 +351,8 @@ class PoseGraph:
                 ),
                 X0,
             )
-        result = close_loops(
-            X0,
-            self._edge_Z.all(),
-            self._edge_sigmas.all(),
-            self._edge_records.all(),
-            loops,
-            window_path,
-            self.settings,
-            self._nodes[0].length,
-        )
+        edges = (self._edge_Z.all(), self._edge_sigmas.all(), self._edge_records.all())
+        result = close_loops(X0, *edges, loops, window_path, self.settings, self._nodes[0].length)
         for n, loop in enumerate(self.loops):
             loop.reason = result.reasons[n]
             loop.accepted = loop.reason == "accepted"
