@@ -87,7 +87,9 @@ def home_scale(windows: list[NoisyWindow]) -> dict[int, float]:
     return scale
 
 
-def _in_home_units(T: torch.Tensor, s_i: float, s_j: float) -> torch.Tensor:
+def in_home_units(T: torch.Tensor, s_i: float, s_j: float) -> torch.Tensor:
+    """GT relative pose ``T`` (camera ``j`` into camera ``i``, metres) in the units of windows of scales
+    ``s_i``, ``s_j`` (window units per metre): the :meth:`PoseGraph.add_loop` convention."""
     M = T.clone()
     M[:3, :3] *= s_i / s_j
     M[:3, 3] *= s_i
@@ -116,7 +118,7 @@ def loop_edges(
             w = torch.randn(3, generator=gen, dtype=torch.float64) * math.radians(loop_rot_deg)
             noise = make_se3(so3_exp(w), torch.randn(3, generator=gen, dtype=torch.float64) * loop_trans)
             T = se3_inverse(gt[i]) @ gt[j] @ noise
-            out.append((i, j, _in_home_units(T, scale[i], scale[j])))
+            out.append((i, j, in_home_units(T, scale[i], scale[j])))
     return out
 
 
@@ -138,7 +140,7 @@ def wrong_loop_edges(
         if j - i > gap and float((p[i] - p[j]).norm()) > wrong_min:
             w = torch.randn(3, generator=gen, dtype=torch.float64) * 0.1
             T = make_se3(so3_exp(w), torch.randn(3, generator=gen, dtype=torch.float64) * 3.0)
-            out.append((i, j, _in_home_units(T, scale[i], scale[j])))
+            out.append((i, j, in_home_units(T, scale[i], scale[j])))
     return out
 
 

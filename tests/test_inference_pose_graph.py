@@ -22,6 +22,7 @@ from pose_graph_oracle import (
     DEPTH_K,
     KITTI_09,
     city_drive,
+    in_home_units,
     loop_edges,
     noisy_windows,
     oracle_case,
@@ -118,6 +119,25 @@ def test_overlap_fusion_averages_the_windows_holding_a_frame():
     assert len([f for f in range(16) if sum(f in ids for ids, _ in windows) > 1]) == 5
 
 
+def exact_loop_closure(gt, windows, pairs):
+    """ATE of the graph of ``windows`` (``(ids, poses, scale)``, pose-only) without and with exact loops
+    between the frame ``pairs`` (GT relative poses in the home windows' units), and the closed graph."""
+    home = {}
+    for ids, _, scale in windows:
+        for f in ids:
+            home.setdefault(f, scale)
+    results = {}
+    for with_loops in (False, True):
+        graph = PoseGraph()
+        for ids, poses, _ in windows:
+            graph.add_window(ids, poses)
+        if with_loops:
+            for i, j in pairs:
+                graph.add_loop(i, j, in_home_units(se3_inverse(gt[i]) @ gt[j], home[i], home[j]))
+        results[with_loops] = ate(gt, graph.optimize())
+    return results[False], results[True], graph
+
+
 def test_exact_loops_close_a_circle_with_scale_drift():
     """Windows with a scale error that compounds round a circle: one true revisit (two loops at the
     end) removes the drift; loops follow the home-window-units convention of add_loop."""
@@ -131,29 +151,9 @@ def test_exact_loops_close_a_circle_with_scale_drift():
         for n in range(1, len(ids)):  # and a yaw bias of 0.004 rad per frame
             bent[n, :3, :3] = bent[n, :3, :3] @ torch.linalg.matrix_power(yaw, n)
         drifted.append((ids, bent, scale * 1.03**k))
-    home = {}
-    for ids, _, scale in drifted:
-        for f in ids:
-            home.setdefault(f, scale)
-
-    def loop(i: int, j: int) -> torch.Tensor:
-        T = se3_inverse(gt[i]) @ gt[j]
-        T[:3, :3] *= home[i] / home[j]
-        T[:3, 3] *= home[i]
-        return T
-
-    results = {}
-    for with_loops in (False, True):
-        graph = PoseGraph()
-        for ids, poses, _ in drifted:
-            graph.add_window(ids, poses)
-        if with_loops:
-            for i, j in ((2, 118), (5, 115)):
-                graph.add_loop(i, j, loop(i, j))
-        results[with_loops] = ate(gt, graph.optimize())
-        if with_loops:
-            assert [lp.accepted for lp in graph.loops] == [True, True]
-    assert results[True] < results[False] / 10, results
+    chain, closed, graph = exact_loop_closure(gt, drifted, [(2, 118), (5, 115)])
+    assert [lp.accepted for lp in graph.loops] == [True, True]
+    assert closed < chain / 10, (chain, closed)
 
 
 def test_known_yaw_drift_closed_to_a_stated_tolerance():
@@ -165,7 +165,7 @@ def test_known_yaw_drift_closed_to_a_stated_tolerance():
     gt = circle(250, radius=30.0, laps=1.25)
     bias = so3_exp(torch.tensor([0.0, 0.002, 0.0], dtype=torch.float64))
     gen = torch.Generator().manual_seed(0)
-    windows, home = [], {}
+    windows = []
     for ids in window_ids(len(gt), 10, 3):
         steps = se3_inverse(gt[ids[:-1]]) @ gt[ids[1:]]
         steps[:, :3, :3] = steps[:, :3, :3] @ bias
@@ -175,28 +175,11 @@ def test_known_yaw_drift_closed_to_a_stated_tolerance():
         scale = math.exp(float(torch.empty(()).uniform_(math.log(0.2), math.log(5.0), generator=gen)))
         poses = torch.stack(poses)
         poses[:, :3, 3] *= scale
-        windows.append((ids, poses))
-        for f in ids:
-            home.setdefault(f, scale)
-
-    def loop(i: int, j: int) -> torch.Tensor:  # exact, in the home windows' units
-        T = se3_inverse(gt[i]) @ gt[j]
-        T[:3, :3] *= home[i] / home[j]
-        T[:3, 3] *= home[i]
-        return T
-
-    results = {}
-    for with_loops in (False, True):
-        graph = PoseGraph()
-        for ids, poses in windows:
-            graph.add_window(ids, poses)
-        if with_loops:
-            for i in range(0, 50, 3):
-                graph.add_loop(i, i + 200, loop(i, i + 200))
-        results[with_loops] = ate(gt, graph.optimize())
+        windows.append((ids, poses, scale))
+    chain, closed, graph = exact_loop_closure(gt, windows, [(i, i + 200) for i in range(0, 50, 3)])
     assert all(lp.accepted for lp in graph.loops)
-    assert 3.5 < results[False] < 5.0, results
-    assert results[True] < 0.35, results  # 1.2 % of the radius, 16x better than the chain
+    assert 3.5 < chain < 5.0, chain
+    assert closed < 0.35, closed  # 1.2 % of the radius, 16x better than the chain
 
 
 def test_staged_initial_guess_survives_a_stop():
