@@ -29,8 +29,8 @@ def test_demo_pipeline_reports_before_and_after(tmp_path):
 @pytest.mark.slow
 @pytest.mark.xfail(
     strict=True,
-    reason="issue 11 is open: at the bench budget the self-supervised adaptation does not yet improve "
-    "the packaged model on this turning target (measured 2.08 m before -> 2.30 m after, constant "
+    reason="issue 20 is open: at the bench budget the self-supervised adaptation does not yet improve "
+    "the packaged model on this turning target (measured 2.13 m before -> 2.25 m after, constant "
     "velocity 2.10 m); strict, so the day it passes the marker has to go",
 )
 def test_demo_adaptation_beats_before_and_constant_velocity(tmp_path):
