@@ -7,9 +7,10 @@ synthetic drives with stops: 118 m ATE from the chain, 6.2 m from the truth, sam
 is therefore built the way pose-graph initialisations are (Carlone et al., ICRA 2015), in three
 problems that each have one minimum: rotations by chordal relaxation
 (``gtsam.InitializePose3.computeOrientationsChordal``); log-scales (linear), which only weigh the
-scale measurements; then, given the rotations, translations and scales together (linear in both:
-``t_b - t_a - s_a R_a t_Z`` and ``s_b - s_Z s_a``, weighted with the scales of the second step), so that
-a loop's translation corrects a scale that a stop left unknown. LM on the full Sim(3) graph refines it.
+scale measurements; then translations given both (linear: ``t_b - t_a = s_a R_a t_Z``). Translations
+and scales together are linear too, but biased: every translation residual vanishes as the scales
+shrink towards 0, so that solve pulls the scales down (by a factor of three near the start of a
+4,500-frame drive). LM on the full Sim(3) graph refines the guess, the loops' translations included.
 
 **Solve.** Gaussian by default: wrong loops are removed before (by
 :mod:`~gpa_adapt.inference.loop_selection`) and after (by their residual: see
