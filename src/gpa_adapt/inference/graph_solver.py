@@ -17,9 +17,10 @@ shrink towards 0, so that solve pulls the scales down (by a factor of three near
 :class:`~gpa_adapt.inference.PoseGraph`), so the loops that stay are trusted with the information
 their sigmas say. A robust kernel (Huber, Cauchy) and variance-component rescaling (each edge
 class's information scaled by its median whitened residual after a first solve, never up) are
-options, kept for the ablation of ``benchmarks/posegraph.py --ablate``: on clean loops they cost
-accuracy whenever the odometry's information is too high for its drift, because they hand the
-correction back to the odometry.
+options, kept for the ablation of ``benchmarks/posegraph.py --ablate``: with the edges' information
+right they change nothing there (the whitened residuals sit at their expected level, so rescaling
+never inflates and the kernel is rarely active) but take two to five times as long; where the
+odometry's information is too high for its drift they hand the correction back to the odometry.
 
 Why gtsam, not pypose (both measured on the KITTI 09 oracle of ``tests/test_inference_pose_graph.py``:
 227 windows, 8 true and 1 wrong loop edges, the same edges, rejection and solve, on this 2-core
