@@ -25,7 +25,7 @@ instead of gtsam (needs ``pip install pypose``; slow: minutes).
 
     python benchmarks/posegraph.py                         # 4,000 frames, 2 threads
     python benchmarks/posegraph.py --quick                 # 1,200 frames
-    python benchmarks/posegraph.py --ablate                # the ablation table (about 30 min)
+    python benchmarks/posegraph.py --ablate                # the ablation table (about 20 min)
     python benchmarks/posegraph.py --ablate --quick        # KITTI 09 and four drives
     python benchmarks/posegraph.py --ablate --gt 00.txt --gt 05.txt --no-synthetic
     python benchmarks/posegraph.py --backends              # + gtsam vs pypose on KITTI 09 (seed 0)
