@@ -213,6 +213,18 @@ class GPAModule(L.LightningModule):
                 param.grad = None
             self.skipped_steps += 1
 
+    def optimizer_step(
+        self, epoch: int, batch_idx: int, optimizer: Any, optimizer_closure: Any = None
+    ) -> None:
+        """Lightning's step, then the gradients are freed at once.
+
+        Lightning zeroes gradients between the next forward and its backward, so without this the
+        previous step's gradients would stay alive through the whole next forward: one extra copy of
+        every trainable parameter at the step's peak (3.2 GiB for the ``kitti`` recipe on VGGT-1B).
+        """
+        super().optimizer_step(epoch, batch_idx, optimizer, optimizer_closure)
+        optimizer.zero_grad(set_to_none=True)
+
     def validation_step(self, batch: dict[str, Any], batch_idx: int) -> Tensor:
         """The same objective on validation windows, logged under ``val/``."""
         result = self._loss(batch)
@@ -247,11 +259,24 @@ class GPAModule(L.LightningModule):
         }
 
     def on_load_checkpoint(self, checkpoint: dict[str, Any]) -> None:
-        """Restore the skipped-step counter and the random state."""
+        """Restore the skipped-step counter and the random state.
+
+        The random state is set now and again when the first resumed step starts: Lightning draws
+        from the global generator in between (the data loader's base seed), which an uninterrupted
+        run did at the start of its epoch instead.
+        """
         state = checkpoint.get("gpa_adapt", {})
         self.skipped_steps = int(state.get("skipped_steps", 0))
         if isinstance(state.get("cpu_rng_state"), Tensor):
             torch.set_rng_state(state["cpu_rng_state"])
+            self._rng_state_to_restore = state["cpu_rng_state"]
+
+    def on_train_batch_start(self, batch: Any, batch_idx: int) -> None:
+        """The first step after a resume starts from the saved random state (see ``on_load_checkpoint``)."""
+        saved = getattr(self, "_rng_state_to_restore", None)
+        if saved is not None:
+            torch.set_rng_state(saved)
+            self._rng_state_to_restore = None
 
     # ------------------------------------------------------------------ export
 

@@ -189,6 +189,7 @@ def fit(
     ckpt_path: str | None = None,
     tensorboard: bool = False,
     say: Callable[[str], None] | None = None,
+    callbacks: list[Any] | None = None,
 ) -> dict[str, Any]:
     """Adapt per ``recipe``; score before/after (and the baselines) on ``eval.sequences``.
 
@@ -196,7 +197,8 @@ def fit(
     heads), ``before_gpa`` (read with the GPA heads), ``baselines.<name>``, ``after`` (each with
     ``ate_rmse``, ``rpe_trans_rmse``, ... and per-sequence values), the exported ``checkpoint``,
     ``global_step``, ``skipped_steps`` (non-finite steps, which Lightning still counts) and
-    ``effective_steps``. ``say`` receives the progress lines (default: print on rank 0).
+    ``effective_steps``. ``say`` receives the progress lines (default: print on rank 0);
+    ``callbacks`` are extra Lightning callbacks for the trainer (e.g. a step timer).
     """
     import lightning as L
 
@@ -215,7 +217,9 @@ def fit(
     lock = RunFolderLock(run_dir) if rank_zero else contextlib.nullcontext()
     with lock:
         _check_run_dir(run_dir, resume, ckpt_path)  # again, now that no other fit can write there
-        return _fit_in(recipe, run_dir, data, eval_sequences, resume, ckpt_path, tensorboard, say)
+        return _fit_in(
+            recipe, run_dir, data, eval_sequences, resume, ckpt_path, tensorboard, say, callbacks or []
+        )
 
 
 def _stopped(err: BaseException, run_dir: Path, trainer: Any, trained: bool) -> Interrupted:
@@ -250,6 +254,7 @@ def _fit_in(
     ckpt_path: str | None,
     tensorboard: bool,
     say: Callable[[str], None],
+    callbacks: list[Any],
 ) -> dict[str, Any]:
     """The body of :func:`fit`, run while the run folder is locked. A SIGTERM during training stops at
     the end of the running step with ``last.ckpt`` saved; any SIGTERM becomes an :class:`Interrupted`
@@ -265,7 +270,7 @@ def _fit_in(
         module = GPAModule.from_backbone(recipe.backbone.source, recipe)
         last = run_dir / "checkpoints" / "last.ckpt"
         stop = CheckpointOnSigterm(last)
-        trainer = build_trainer(recipe, run_dir, tensorboard=tensorboard, callbacks=[stop])
+        trainer = build_trainer(recipe, run_dir, tensorboard=tensorboard, callbacks=[stop, *callbacks])
         trainable = sum(p.numel() for p in module.parameters() if p.requires_grad)
         say(f"trainable parameters: {trainable:,} of {sum(p.numel() for p in module.parameters()):,}")
         with lightning_stops_on_sigterm():

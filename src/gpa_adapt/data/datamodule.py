@@ -5,8 +5,11 @@ option mappings or sequence objects). All of them are opened and checked in the 
 :meth:`VideoWindowDataModule.setup` (missing files, bad calibration, too-short sequences fail there,
 before any worker starts). Training draws a fixed number of random windows per epoch (uniform over
 all window positions of all training sequences) from a generator seeded with ``(seed, epoch)``, so a
-run is reproducible whatever the number of workers; validation and prediction use ordered
-overlapping windows. Workers are forked processes; each opens its own video decoders. (Do not call
+run is reproducible whatever the number of workers, and a run resumed from a checkpoint taken in the
+middle of an epoch continues with the epoch's next window (the module's ``state_dict`` holds how many
+windows of the epoch were trained on; one process only: under DDP an epoch restarts, as Lightning
+warns); validation and prediction use ordered overlapping windows. Workers are forked processes;
+each opens its own video decoders. (Do not call
 ``cv2.setNumThreads`` in a ``worker_init_fn``: in a forked worker it waits forever on the thread pool
 inherited from the parent.)
 
@@ -18,6 +21,7 @@ when every sample has GT), ``frame_ids`` ``(B, S)``, ``timestamps`` ``(B, S)`` f
 
 from __future__ import annotations
 
+import warnings
 from collections.abc import Iterator, Mapping
 from collections.abc import Sequence as SequenceABC
 from os import PathLike
@@ -33,6 +37,8 @@ from gpa_adapt.data.windows import WindowReader, check_window_fits, window_span,
 from gpa_adapt.errors import ConfigError, DataError
 
 __all__ = ["RandomWindowSampler", "VideoWindowDataModule", "WindowDataset", "collate_windows"]
+
+_NOT_RESUMABLE = r"You're resuming from a checkpoint that ended before the epoch ended"
 
 WindowKey = tuple[int, int, int]
 """``(sequence index, first frame, augmentation seed)``: what a sampler hands the dataset."""
@@ -75,7 +81,8 @@ class RandomWindowSampler(Sampler[WindowKey]):
     """``windows_per_epoch`` random window keys per epoch, uniform over all valid window positions.
 
     The draws depend only on ``(seed, epoch)``; Lightning calls :meth:`set_epoch` before each epoch,
-    and iterating without it advances the epoch by one.
+    and iterating without it advances the epoch by one. :meth:`resume_at` makes the next iteration of
+    an epoch skip the windows a checkpointed run had already trained on.
     """
 
     def __init__(
@@ -93,6 +100,11 @@ class RandomWindowSampler(Sampler[WindowKey]):
         self.seed = seed
         self.epoch = 0
         self._explicit_epoch = False
+        self._resume: tuple[int, int] | None = None
+
+    def resume_at(self, epoch: int, windows_done: int) -> None:
+        """The next iteration of ``epoch`` starts after its first ``windows_done`` draws."""
+        self._resume = (int(epoch), int(windows_done))
 
     def set_epoch(self, epoch: int) -> None:
         self.epoch = epoch
@@ -107,10 +119,14 @@ class RandomWindowSampler(Sampler[WindowKey]):
         aug_seeds = torch.randint(2**62, (self.windows_per_epoch,), generator=generator)
         seq_index = torch.searchsorted(self.offsets, flat, right=True) - 1
         starts = flat - self.offsets[seq_index]
+        keys = list(zip(seq_index.tolist(), starts.tolist(), aug_seeds.tolist()))
+        if self._resume is not None and self._resume[0] == self.epoch:
+            keys = keys[self._resume[1] :]
+        self._resume = None
         if not self._explicit_epoch:
             self.epoch += 1
         self._explicit_epoch = False
-        return iter(zip(seq_index.tolist(), starts.tolist(), aug_seeds.tolist()))
+        return iter(keys)
 
 
 def collate_windows(samples: list[dict[str, Any]]) -> dict[str, Any]:
@@ -200,6 +216,28 @@ class VideoWindowDataModule(L.LightningDataModule):
         self.train_reader = WindowReader(window, step, resize, mode, augment=self.augment)
         self.eval_reader = WindowReader(window, step, resize, mode)
         self.sequences: dict[str, list[FrameSequence]] = {}
+        self._resume: tuple[int, int] | None = None
+
+    def state_dict(self) -> dict[str, Any]:
+        """Where training is in its epoch (saved in Lightning checkpoints): ``{"epoch", "windows_done"}``.
+
+        Empty outside a single-process fit (DDP shards and shuffles the windows; its epochs restart).
+        """
+        trainer = self.trainer
+        if trainer is None or trainer.world_size > 1 or not trainer.training:
+            return {}
+        done = trainer.fit_loop.epoch_loop.batch_progress.current.processed
+        return {"epoch": int(trainer.current_epoch), "windows_done": int(done) * self.batch_size}
+
+    def load_state_dict(self, state_dict: dict[str, Any]) -> None:
+        """Resume the saved epoch after its trained windows (called by Lightning before the loaders).
+
+        Lightning's warning that a plain ``DataLoader`` cannot resume mid-epoch is then moot; it is
+        silenced for this process.
+        """
+        if state_dict:
+            self._resume = (int(state_dict["epoch"]), int(state_dict["windows_done"]))
+            warnings.filterwarnings("ignore", message=_NOT_RESUMABLE)
 
     def _open_split(self, split: str) -> list[FrameSequence]:
         if split not in self.sequences:
@@ -256,6 +294,9 @@ class VideoWindowDataModule(L.LightningDataModule):
         sampler = RandomWindowSampler(
             [len(s) for s in sequences], self.window, self.step, self.windows_per_epoch, self.seed
         )
+        if self._resume is not None:
+            sampler.resume_at(*self._resume)
+            self._resume = None
         return self._loader(WindowDataset(sequences, self.train_reader), sampler)
 
     def val_dataloader(self) -> DataLoader | list[DataLoader]:
