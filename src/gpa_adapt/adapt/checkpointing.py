@@ -4,7 +4,9 @@
 :func:`gpa_adapt.files.atomic_open`, so ``last.ckpt`` is always a complete checkpoint (the earlier one
 until the new one is on disk), a full disk or a file-size limit is a one-line
 :class:`~gpa_adapt.errors.OutputError` naming the file, and no second copy of the checkpoint is held
-in memory (Lightning's default serialises into a buffer first).
+in memory (Lightning's default serialises into a buffer first); checkpoints are read back memory-mapped
+(:func:`load_training_checkpoint`), so a resume does not hold the whole file in memory next to the
+network it restores.
 
 :class:`CheckpointOnSigterm` completes Lightning's SIGTERM handling: Lightning records the signal and
 raises ``SIGTERMException`` at the end of the running training step; this callback then saves the
@@ -23,7 +25,22 @@ from lightning.pytorch.utilities.exceptions import SIGTERMException
 
 from gpa_adapt.files import atomic_open
 
-__all__ = ["AtomicCheckpointIO", "CheckpointOnSigterm"]
+__all__ = ["AtomicCheckpointIO", "CheckpointOnSigterm", "load_training_checkpoint"]
+
+
+def load_training_checkpoint(path: str | Path, *, weights_only: bool = True) -> dict[str, Any]:
+    """A Lightning checkpoint read with ``torch.load(mmap=True)`` onto the CPU.
+
+    Tensors are views of the file's pages: nothing is read until used, parts never used (the
+    optimizer moments, when only the weights are wanted) cost no memory, and pages read once are
+    page cache that the kernel can drop. Files in the legacy (non-zip) format are read whole.
+    """
+    try:
+        return torch.load(str(path), map_location="cpu", weights_only=weights_only, mmap=True)
+    except RuntimeError as err:
+        if "mmap" not in str(err):
+            raise
+        return torch.load(str(path), map_location="cpu", weights_only=weights_only)
 
 
 class AtomicCheckpointIO(TorchCheckpointIO):
@@ -36,6 +53,15 @@ class AtomicCheckpointIO(TorchCheckpointIO):
             )
         with atomic_open(Path(path), "wb") as handle:
             torch.save(checkpoint, handle)
+
+    def load_checkpoint(self, path: Any, map_location: Any = None, weights_only: bool | None = None) -> dict:
+        """``torch.load`` memory-mapped (:func:`load_training_checkpoint`); a missing file is named.
+
+        ``weights_only`` unless the caller asks otherwise (a checkpoint to resume need not run code).
+        """
+        if not Path(path).is_file():
+            raise FileNotFoundError(f"Checkpoint file not found: {path}")
+        return load_training_checkpoint(path, weights_only=weights_only is not False)
 
 
 class CheckpointOnSigterm(Callback):

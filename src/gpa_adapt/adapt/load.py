@@ -10,8 +10,10 @@ import os
 from collections.abc import Sequence
 from pathlib import Path
 
+from gpa_adapt.adapt.checkpointing import load_training_checkpoint
 from gpa_adapt.adapt.export import read_embedded_recipe
 from gpa_adapt.adapt.module import GPAModule
+from gpa_adapt.backbone import VGGTConfig, empty_vggt
 from gpa_adapt.errors import CheckpointError
 from gpa_adapt.recipe import load_recipe
 
@@ -42,7 +44,7 @@ def load_module(path: str | os.PathLike[str], overrides: Sequence[str] = ()) -> 
     path = _checkpoint_file(Path(path))
     if path.suffix == ".ckpt":
         try:
-            module = GPAModule.load_from_checkpoint(str(path), map_location="cpu", weights_only=True)
+            module = _from_lightning_checkpoint(path)
         except CheckpointError:
             raise
         except Exception as err:  # UnpicklingError, zip/stream errors, missing keys, ...
@@ -56,3 +58,25 @@ def load_module(path: str | os.PathLike[str], overrides: Sequence[str] = ()) -> 
     embedded = read_embedded_recipe(path)
     recipe = load_recipe(embedded if embedded is not None else None, overrides, check_components=False)
     return GPAModule.from_exported(path, recipe)
+
+
+def _from_lightning_checkpoint(path: Path) -> GPAModule:
+    """The module of a training checkpoint without reading the optimizer state it also holds.
+
+    The file is memory-mapped (:func:`~gpa_adapt.adapt.checkpointing.load_training_checkpoint`) and
+    the network built without weights (:func:`~gpa_adapt.backbone.empty_vggt`), so its parameters
+    are the file's own pages: exporting a VGGT-1B checkpoint of 11 GB (weights and AdamW moments)
+    holds about one copy of the weights instead of the whole file plus a randomly initialised network.
+    """
+    checkpoint = load_training_checkpoint(path)
+    hparams = checkpoint.get("hyper_parameters") or {}
+    if "vggt_config" not in hparams or "state_dict" not in checkpoint:
+        raise CheckpointError(
+            f"{path} is not a gpa-adapt training checkpoint (no hyper_parameters.vggt_config or state_dict)"
+        )
+    network = empty_vggt(VGGTConfig.from_dict(hparams["vggt_config"]))
+    module = GPAModule(hparams.get("recipe"), model=network)
+    module.load_state_dict(checkpoint["state_dict"], strict=True, assign=True)
+    module.on_load_checkpoint(checkpoint)
+    module._rng_state_to_restore = None  # no training continues from a loaded module
+    return module

@@ -13,6 +13,7 @@ __all__ = [
     "CheckpointError",
     "VGGTConfig",
     "build_vggt",
+    "empty_vggt",
     "extri_intri_to_pose_encoding",
     "load_backbone",
     "pose_encoding_to_extri_intri",
@@ -22,6 +23,7 @@ __all__ = [
 ]
 
 _LAZY = {
+    "empty_vggt": "gpa_adapt.backbone.loading",
     "load_backbone": "gpa_adapt.backbone.loading",
     "read_checkpoint_config": "gpa_adapt.backbone.checkpoint_layout",
     "save_backbone": "gpa_adapt.backbone.checkpoint_layout",

@@ -70,6 +70,7 @@ __all__ = [
     "CONFIG_METADATA_KEY",
     "LoadReport",
     "apply_overrides",
+    "empty_vggt",
     "infer_config",
     "infer_config_with_assumptions",
     "load_backbone",
@@ -110,6 +111,18 @@ def _parameters_on_meta() -> Iterator[None]:
         yield
     finally:
         nn.Module.register_parameter = original  # type: ignore[method-assign]
+
+
+def empty_vggt(config: VGGTConfig) -> VGGT:
+    """A :class:`VGGT` whose parameters are on the meta device (buffers real): allocates no weights.
+
+    For a network whose weights come next from a file, ``load_state_dict(state, assign=True)``; a
+    parameter left unfilled stays on meta (and fails on first use).
+    """
+    from gpa_adapt.backbone.vggt import build_vggt
+
+    with _parameters_on_meta():
+        return build_vggt(config)
 
 
 def _build(config: VGGTConfig, *, on_meta: bool, where: str) -> nn.Module:
