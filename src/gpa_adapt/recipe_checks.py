@@ -161,6 +161,10 @@ def _check_trainer(recipe: Recipe) -> None:
         0,
         "0 (only last.ckpt) or a positive number of steps",
     )
+    if trainer.precision is not None:
+        from gpa_adapt.precision import AUTO, LIGHTNING_PRECISIONS
+
+        _choice("trainer.precision", str(trainer.precision), [AUTO, *LIGHTNING_PRECISIONS])
     if recipe.threads is not None:
         _integer("threads", recipe.threads, 1, "a positive number of CPU threads, or null")
 

@@ -146,16 +146,22 @@ class GPAModule(L.LightningModule):
         """One window ``(S, 3, H, W)`` (K ``(3, 3)`` of those pixels) -> ``WindowPrediction``.
 
         In GPA mode without ``intrinsics`` the prediction carries no K, so that
-        :func:`~gpa_adapt.inference.predict_trajectory` uses the window's own (data set) K.
+        :func:`~gpa_adapt.inference.predict_trajectory` uses the window's own (data set) K. The
+        network runs in the recipe's ``trainer.precision`` (bf16 autocast for ``bf16-mixed``, the
+        hardware's choice for ``auto``; :func:`gpa_adapt.precision.inference_autocast`).
         """
         from gpa_adapt.inference import WindowPrediction
+        from gpa_adapt.precision import inference_autocast
 
         was_training = self.training
         self.eval()
         try:
             param = next(self.model.parameters())
             batch_K = None if intrinsics is None else intrinsics[None].to(param.device, torch.float32)
-            out = self(images[None].to(param.device, torch.float32), batch_K)
+            batch = images[None].to(param.device, torch.float32)
+            with inference_autocast(self.recipe.trainer.precision, param.device):
+                outputs = self.model(batch)  # autocast for the network only, the heads are read in fp32
+            out = read_heads(outputs, tuple(batch.shape[-2:]), batch_K, self.recipe.heads)
         finally:
             self.train(was_training)
         known_K = intrinsics is not None or self.recipe.heads.mode == "vggt"

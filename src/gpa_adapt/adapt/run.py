@@ -28,10 +28,18 @@ from gpa_adapt.data import FrameSequence, open_sequence
 from gpa_adapt.errors import ConfigError, Interrupted
 from gpa_adapt.files import atomic_write_text
 from gpa_adapt.interrupts import lightning_stops_on_sigterm
+from gpa_adapt.precision import run_precision
 from gpa_adapt.recipe import Recipe, load_recipe, recipe_to_dict, recipe_to_yaml
 from gpa_adapt.report import write_report
 
-__all__ = ["SequenceCache", "build_datamodule", "build_trainer", "fit", "is_rank_zero", "validate"]
+__all__ = [
+    "SequenceCache",
+    "build_datamodule",
+    "build_trainer",
+    "fit",
+    "is_rank_zero",
+    "validate",
+]
 
 
 def is_rank_zero() -> bool:
@@ -124,6 +132,7 @@ def build_trainer(
     )
     monitors = [LearningRateMonitor(logging_interval="step")] if loggers else []
     kwargs = section.trainer_kwargs()
+    kwargs["precision"] = run_precision(section)[0]
     plugins = kwargs.pop("plugins", None)
     plugins = list(plugins) if isinstance(plugins, list | tuple) else [plugins] if plugins else []
     if not any(isinstance(p, CheckpointIO) for p in plugins):
@@ -273,6 +282,10 @@ def _fit_in(
         trainer = build_trainer(recipe, run_dir, tensorboard=tensorboard, callbacks=[stop, *callbacks])
         trainable = sum(p.numel() for p in module.parameters() if p.requires_grad)
         say(f"trainable parameters: {trainable:,} of {sum(p.numel() for p in module.parameters()):,}")
+        precision, note = run_precision(recipe.trainer)
+        summary["precision"] = precision
+        if note:
+            say(f"precision: {precision} ({note})")
         with lightning_stops_on_sigterm():
             trainer.fit(module, datamodule=data, ckpt_path=str(last) if resume else ckpt_path)
         trained = True

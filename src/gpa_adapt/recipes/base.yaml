@@ -33,7 +33,9 @@ eval:
   align: sim3
 trainer:
   max_steps: 1000
-  precision: bf16-mixed
+  # auto: bf16-mixed on a GPU with bf16 (16-mixed on older ones) and on a CPU whose bf16 is native and
+  # measured faster, 32-true elsewhere (gpa_adapt.precision); the run prints what it chose
+  precision: auto
   gradient_clip_val: 1.0
   log_every_n_steps: 10
   accumulate_grad_batches: 1
