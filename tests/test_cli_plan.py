@@ -2,7 +2,9 @@
 
 from __future__ import annotations
 
-from gpa_adapt.backbone import VGGTConfig
+from gpa_adapt.adapt.optim import group_parameter_names
+from gpa_adapt.adapt.params import trainable_parameters
+from gpa_adapt.backbone import VGGTConfig, build_vggt
 from gpa_adapt.cli import main
 from gpa_adapt.plan import plan_memory
 from gpa_adapt.recipe import load_recipe
@@ -12,8 +14,14 @@ def test_plan_of_the_demo_checkpoint_equals_plan_memory_of_its_config(capsys):
     assert main(["plan", "--recipe", "demo"]) == 0
     printed = capsys.readouterr().out
     recipe = load_recipe("demo")
+    config = VGGTConfig.preset("tiny").with_heads(("camera", "depth"))
+    names = [n for n, _ in build_vggt(config).named_parameters()]
+    trained = trainable_parameters(names, recipe.freeze.train, recipe.freeze.freeze)
+    fresh = [n for n in names if n.startswith(("camera_head.", "depth_head."))]  # backbone.init: heads
+    groups = [g["names"] for g in group_parameter_names(names, trained, recipe.optim, fresh)]
+    assert recipe.trainer.accelerator == "cpu" and printed.startswith("training step on cpu, 32-true")
     expected = plan_memory(
-        VGGTConfig.preset("tiny").with_heads(("camera", "depth")),
+        config,
         list(recipe.freeze.train),
         frozen=list(recipe.freeze.freeze),
         window=recipe.data.window,
@@ -21,6 +29,8 @@ def test_plan_of_the_demo_checkpoint_equals_plan_memory_of_its_config(capsys):
         batch_size=recipe.data.batch_size,
         precision=recipe.trainer.precision,
         checkpointing=recipe.optim.activation_checkpointing,
+        device="cpu",
+        optimizer_groups=groups,
     )
     assert printed.strip() == expected.format().strip()
 
@@ -40,3 +50,58 @@ def test_plan_without_a_checkpoint_names_the_source_and_the_fix(capsys):
     assert main(["plan", "--recipe", "kitti", "backbone.source=/nowhere/vggt.safetensors"]) == 2
     err = capsys.readouterr().err
     assert "/nowhere/vggt.safetensors" in err and "--preset vggt-1b" in err
+
+
+def test_plan_for_a_budget_names_the_longest_window_at_each_size(capsys):
+    from gpa_adapt.plan_fit import plan_recipe
+
+    assert main(["plan", "--recipe", "kitti", "--preset", "vggt-1b", "--memory", "24GiB"]) == 0
+    out = capsys.readouterr().out
+    assert "memory budget 25.77 GB (24.00 GiB)" in out and "training step on cuda, bf16-mixed" in out
+    rows = {line.split()[0]: line.split() for line in out.splitlines() if line[:3].isdigit()}
+    assert list(rows)[0] == "518x518" and "154x518" in rows
+    recipe = load_recipe("kitti")
+    budget = 24 * 2**30
+    for size, row in rows.items():
+        hw = tuple(int(v) for v in size.split("x"))
+        window = int(row[1])
+        fits = plan_recipe(recipe, preset="vggt-1b", window=window, image_hw=hw).peak
+        over = plan_recipe(recipe, preset="vggt-1b", window=window + 1, image_hw=hw).peak
+        assert fits <= budget < over, (size, window)  # the longest, not just one that fits
+        assert f"{fits / 2**30:.2f}" == row[2]
+    assert int(rows["154x518"][1]) > int(rows["518x518"][1])
+    # freezing more lets a longer window fit at the recipe's size
+    other = {
+        line.split(":")[0].strip(): int(line.split()[-1])
+        for line in out.splitlines()
+        if "freeze.train=" in line
+    }
+    heads_only = other["freeze.train=[camera_head,depth_head]"]
+    assert (
+        heads_only
+        > other["freeze.train=[aggregator.global_blocks.*,camera_head,depth_head]"]
+        > int(rows["518x518"][1])
+    )
+
+
+def test_plan_for_a_budget_too_small_and_for_this_cpu(capsys):
+    assert main(["plan", "--recipe", "kitti", "--preset", "vggt-1b", "--memory", "8GiB"]) == 0
+    out = capsys.readouterr().out
+    assert "518x518         none" in out and "it does not fit" in out
+    assert (
+        main(
+            [
+                "plan",
+                "--recipe",
+                "kitti",
+                "--preset",
+                "vggt-1b",
+                "--device",
+                "cpu",
+                "trainer.precision=32-true",
+            ]
+        )
+        == 0
+    )
+    out = capsys.readouterr().out
+    assert out.startswith("training step on cpu, 32-true") and "optimizer step" in out

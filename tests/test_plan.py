@@ -128,8 +128,21 @@ def test_parameter_gradient_and_optimizer_counts():
     assert minus.trainable_parameters == camera - trunk
     sgd = plan_memory(config, ["camera_head"], window=2, image_hw=(28, 42), optimizer="sgd")
     assert sgd.optimizer_state == 0
-    assert plan.total == plan.parameters + plan.gradients + plan.optimizer_state + plan.activations
-    assert "trainable parameters" in plan.format()
+    fixed = plan.parameters + plan.gradients + plan.optimizer_state
+    assert plan.total == fixed + plan.optimizer_step + plan.activations
+    assert "trainable parameters" in plan.format() and "optimizer step" in plan.format()
+    # CUDA's foreach AdamW: one sqrt(exp_avg_sq) of the whole group; a CPU's single-tensor AdamW:
+    # two temporaries of the largest parameter; SGD none
+    largest = max(p.numel() for p in model.camera_head.parameters())
+    assert plan.optimizer_step == 4 * camera
+    cpu = plan_memory(config, ["camera_head"], window=2, image_hw=(28, 42), device="cpu")
+    assert cpu.optimizer_step == 2 * 4 * largest and cpu.device == "cpu"
+    assert sgd.optimizer_step == 0
+    names = sorted(n for n, _ in model.camera_head.named_parameters())
+    halves = [[f"camera_head.{n}" for n in names[::2]], [f"camera_head.{n}" for n in names[1::2]]]
+    grouped = plan_memory(config, ["camera_head"], window=2, image_hw=(28, 42), optimizer_groups=halves)
+    sizes = [sum(dict(model.named_parameters())[n].numel() for n in g) for g in halves]
+    assert grouped.optimizer_step == 4 * max(sizes) < plan.optimizer_step
 
 
 def test_frozen_prefix_and_checkpointing_and_precision():

@@ -27,12 +27,9 @@ def cpu(monkeypatch):
     return set_cpu
 
 
-def test_auto_picks_fp32_on_a_cpu_without_native_or_fast_bf16(cpu):
+def test_auto_picks_fp32_on_a_cpu_without_native_bf16(cpu):
     cpu(SLOW)
     assert prec.resolve_precision("auto", "cpu")[0] == "32-true"
-    cpu(prec.Bf16Cost(0.1, 0.2, native=True))  # native but measured slower
-    precision, note = prec.resolve_precision("auto", "cpu")
-    assert precision == "32-true" and "2.00x" in note
     cpu(FAST)
     assert prec.resolve_precision("auto", "cpu")[0] == "bf16-mixed"
     assert prec.resolve_precision("bf16-mixed", "cpu") == ("bf16-mixed", "")  # explicit is kept

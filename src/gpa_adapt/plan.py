@@ -3,7 +3,8 @@
 ``plan_memory(config, ["aggregator.global_blocks.*", "camera_head*"], window=10, image_hw=(154, 518),
 checkpointing=True)`` answers "will this recipe fit on my GPU?" without allocating anything. The
 inference counterpart (``plan_inference_memory``, ``max_inference_window``, ``parse_memory``) lives
-in :mod:`gpa_adapt.plan_inference` and is re-exported here.
+in :mod:`gpa_adapt.plan_inference` and is re-exported here; a recipe's plan and the budget search
+are in :mod:`gpa_adapt.plan_fit`.
 
 Model of a step (what autograd keeps; verified against measured peaks in ``tests/test_plan.py`` and
 ``benchmarks/gpu_check.py``):
@@ -21,30 +22,37 @@ Model of a step (what autograd keeps; verified against measured peaks in ``tests
   autocast dtypes are assumed (linears and SDPA in bf16, LayerNorms and the residual stream in
   fp32, heads in fp32) plus bf16 copies of the weights that take part in backward.
 
-``total`` is the sum of the four parts (an upper bound: in a real step the activations are freed
-while the gradients fill up); ``peak`` is ``parameters + optimizer_state + max(activations,
-gradients)``, the steady-state high-water mark (measured CPU peaks of the step itself match
-``working_set = max(activations, gradients)`` within about 10 %).
+The optimizer step adds a transient while gradients and both moments are alive: AdamW's
+``sqrt(exp_avg_sq)``. Without a GPU (single-tensor AdamW, torch's default on a CPU) that is two
+temporaries of the largest trainable parameter; on CUDA (multi-tensor "foreach") one temporary of
+the largest parameter group, e.g. 2.3 GiB for the ``kitti`` recipe's 0.1x-rate aggregator group.
+``GPAModule`` frees a step's gradients right after the optimizer has used them, so they are never
+alive through the next forward.
+
+``total`` is the sum of the parts (an upper bound: in a real step the activations are freed while
+the gradients fill up); ``peak`` is ``parameters + optimizer_state + max(activations, gradients +
+optimizer_step)``, the steady-state high-water mark (measured CPU peaks of the step itself match
+``working_set`` within about 10 %; VGGT-1B: ``benchmarks/real_size.py``).
 """
 
 from __future__ import annotations
 
-import math
+import functools
+import json
 from dataclasses import dataclass, field
-from pathlib import Path
 
 import torch
 
 from gpa_adapt.adapt.params import trainable_parameters
-from gpa_adapt.backbone.config import DPTHeadConfig, VGGTConfig
+from gpa_adapt.backbone.config import VGGTConfig
 from gpa_adapt.errors import ConfigError
+from gpa_adapt.plan_activations import block_activation_bytes, dpt_activation_bytes
 from gpa_adapt.plan_inference import (
     InferencePlan,
     max_inference_window,
     parse_memory,
     plan_inference_memory,
 )
-from gpa_adapt.recipe import Recipe
 
 __all__ = [
     "InferencePlan",
@@ -52,11 +60,12 @@ __all__ = [
     "block_activation_bytes",
     "dpt_activation_bytes",
     "max_inference_window",
+    "optimizer_step_bytes",
     "parse_memory",
     "plan_inference_memory",
     "plan_memory",
-    "plan_recipe",
 ]
+
 
 PRECISIONS = ("bf16-mixed", "16-mixed", "32-true")
 OPTIMIZERS = {"adamw": 2, "adam": 2, "sgd": 0, "sgd-momentum": 1}
@@ -66,7 +75,11 @@ _BLOCK_UNITS = ("aggregator.patch_embed.blocks.", "aggregator.frame_blocks.", "a
 
 @dataclass(frozen=True)
 class MemoryPlan:
-    """Bytes of one training step; ``breakdown`` splits ``activations`` by unit."""
+    """Bytes of one training step; ``breakdown`` splits ``activations`` by unit.
+
+    ``device`` and ``precision`` are what the plan assumed (``notes`` says why, e.g. how
+    ``trainer.precision: auto`` was resolved).
+    """
 
     parameters: int
     gradients: int
@@ -75,19 +88,26 @@ class MemoryPlan:
     trainable_parameters: int
     total_parameters: int
     breakdown: dict[str, int] = field(default_factory=dict)
+    optimizer_step: int = 0
+    device: str = "cuda"
+    precision: str = "bf16-mixed"
+    notes: tuple[str, ...] = ()
 
     @property
     def total(self) -> int:
-        """Sum of all four parts (upper bound of the peak)."""
-        return self.parameters + self.gradients + self.optimizer_state + self.activations
+        """Sum of all parts (upper bound of the peak)."""
+        return (
+            self.parameters + self.gradients + self.optimizer_state + self.optimizer_step + self.activations
+        )
 
     @property
     def working_set(self) -> int:
-        """What a step adds on top of parameters and optimizer state: ``max(activations, gradients)``.
+        """What a step adds on top of parameters and optimizer state:
+        ``max(activations, gradients + optimizer_step)``.
 
         Backward frees saved activations while it fills the gradients, so the two barely add up.
         """
-        return max(self.activations, self.gradients)
+        return max(self.activations, self.gradients + self.optimizer_step)
 
     @property
     def peak(self) -> int:
@@ -95,17 +115,20 @@ class MemoryPlan:
         return self.parameters + self.optimizer_state + self.working_set
 
     def format(self) -> str:
-        """A small fixed-width table in GiB."""
+        """A small fixed-width table in GiB, after the device and precision it assumes."""
         rows = [
             ("parameters", self.parameters),
             ("gradients", self.gradients),
             ("optimizer state", self.optimizer_state),
+            ("optimizer step", self.optimizer_step),
             ("activations", self.activations),
             ("total (sum)", self.total),
             ("working set", self.working_set),
             ("peak (estimate)", self.peak),
         ]
         lines = [
+            f"training step on {self.device}, {self.precision}"
+            + "".join(f"\n  {note}" for note in self.notes),
             f"trainable parameters: {self.trainable_parameters:,} of {self.total_parameters:,}",
             f"{'part':<18}{'GiB':>10}",
         ]
@@ -116,78 +139,13 @@ class MemoryPlan:
         return "\n".join(lines)
 
 
-def block_activation_bytes(
-    tokens: int,
-    dim: int,
-    hidden: int,
-    heads: int,
-    *,
-    qk_norm: bool,
-    rope: bool,
-    trainable: bool,
-    mixed: bool,
-) -> int:
-    """Bytes one pre-norm attention block keeps for backward on ``tokens`` tokens (all groups together).
-
-    Input-gradient path (kept whenever gradients flow through the block): LN1 input ``x`` (residual
-    dtype), the qkv output ``3 dim`` (v and the QK-norm inputs are views of it), fp32 QK-norm inputs
-    under autocast, rotated/normalised q and k for SDPA, SDPA output and logsumexp, LN2 input, fc1
-    output (GELU input, ``hidden``). Trainable blocks add the inputs of qkv, proj, fc1, fc2 and of both
-    LayerScales (proj and fc2 outputs).
-    """
-    low = 2 if mixed else _FP32
-    per_token = _FP32 * dim  # LN1 input (residual stream is fp32)
-    per_token += low * 3 * dim  # qkv output
-    if qk_norm and mixed:
-        per_token += _FP32 * 2 * dim  # fp32 casts of q, k for the QK LayerNorms
-    if qk_norm or rope:
-        per_token += low * 2 * dim  # new q, k fed to SDPA
-    per_token += low * dim + _FP32 * heads  # SDPA output + logsumexp
-    per_token += _FP32 * dim  # LN2 input
-    per_token += low * hidden  # fc1 output (GELU input)
-    if trainable:
-        per_token += low * dim  # LN1 output (qkv input)
-        per_token += low * dim  # head-merged attention output (proj input)
-        per_token += low * dim  # proj output (LayerScale 1 input)
-        per_token += low * dim  # LN2 output (fc1 input)
-        per_token += low * hidden  # GELU output (fc2 input)
-        per_token += low * dim  # fc2 output (LayerScale 2 input)
-    return tokens * per_token
-
-
-def dpt_activation_bytes(
-    cfg: DPTHeadConfig, images: int, grid_hw: tuple[int, int], image_hw: tuple[int, int], trainable: bool
-) -> int:
-    """Bytes a DPT head keeps for backward over ``images`` frames (it always runs in fp32).
-
-    Counts, per frame, the feature maps of the four taps, the RefineNet residual units (two ReLU
-    outputs each), the 1x1 ``out_conv`` inputs after each upsampling, the full-resolution head and
-    its outputs. Inputs needed only for weight gradients (conv inputs) count when ``trainable``.
-    Adds the backward working set at full resolution (gradient of the 32-channel ReLU and of its
-    input, alive together while the saved maps still are), which the measured peaks show.
-    """
-    grid_h, grid_w = grid_hw
-    n = grid_h * grid_w
-    coarse = math.ceil(grid_h / 2) * math.ceil(grid_w / 2)
-    oc, feats = cfg.out_channels, cfg.features
-    scale = 1 / cfg.down_ratio
-    full = round(image_hw[0] * scale) * round(image_hw[1] * scale)
-    always = 0.0
-    weights = 4 * n * cfg.dim_in  # normalised taps laid out as maps (projects input)
-    weights += n * sum(oc)  # projects output (+pos embed): resize / layer3_rn input
-    weights += 16 * n * oc[0] + 4 * n * oc[1] + coarse * oc[3]  # resize outputs: layer_rn inputs
-    always += feats * (2 * coarse + 4 * n + 4 * 4 * n + 4 * 16 * n)  # residual conv units
-    weights += feats * (n + 4 * n + 16 * n + 64 * n)  # out_conv inputs after each upsampling
-    weights += feats * 64 * n  # output_conv1 input
-    if not cfg.feature_only:
-        weights += feats // 2 * full  # output_conv2[0] input
-        always += 32 * full  # ReLU output (also the last conv's input)
-        always += 2 * cfg.output_dim * full  # activations and returned value / confidence
-        always += 2 * 32 * full  # backward working set at full resolution
-    else:
-        always += feats * full
-    per_frame = always + (weights if trainable else 0)
-    return int(_FP32 * per_frame * images)
+def optimizer_step_bytes(optimizer: str, device: str, group_sizes: list[int], largest_parameter: int) -> int:
+    """Transient bytes of one optimizer step on top of gradients and state (see the module docstring)."""
+    if optimizer not in ("adamw", "adam") or not group_sizes:
+        return 0
+    if device == "cuda":
+        return _FP32 * max(group_sizes)  # foreach: sqrt(exp_avg_sq) of a whole group
+    return 2 * _FP32 * largest_parameter  # single tensor: sqrt(exp_avg_sq) and its quotient
 
 
 def _units(config: VGGTConfig) -> list[str]:
@@ -219,10 +177,27 @@ def _unit_of(name: str, config: VGGTConfig) -> str:
 
 
 def _parameters(config: VGGTConfig) -> dict[str, tuple[int, bool]]:
+    """``{name: (numel, requires_grad)}`` of a meta-device model (cached per config)."""
+    return _parameters_of(json.dumps(config.to_dict(), sort_keys=True))
+
+
+def _trainable_names(config: VGGTConfig, train: tuple[str, ...], frozen: tuple[str, ...]) -> frozenset[str]:
+    """Names the globs train (cached: a budget search plans the same recipe many times)."""
+    return _trainable_of(json.dumps(config.to_dict(), sort_keys=True), train, frozen)
+
+
+@functools.lru_cache(maxsize=64)
+def _trainable_of(config_json: str, train: tuple[str, ...], frozen: tuple[str, ...]) -> frozenset[str]:
+    params = _parameters_of(config_json)
+    return frozenset(n for n in trainable_parameters(params, train, frozen) if params[n][1])
+
+
+@functools.lru_cache(maxsize=16)
+def _parameters_of(config_json: str) -> dict[str, tuple[int, bool]]:
     from gpa_adapt.backbone.vggt import build_vggt
 
     with torch.device("meta"):
-        model = build_vggt(config)
+        model = build_vggt(VGGTConfig.from_dict(json.loads(config_json)))
     return {name: (p.numel(), p.requires_grad) for name, p in model.named_parameters()}
 
 
@@ -237,6 +212,9 @@ def plan_memory(
     checkpointing: bool = False,
     optimizer: str = "adamw",
     frozen: list[str] | tuple[str, ...] = (),
+    device: str = "cuda",
+    optimizer_groups: list[list[str]] | None = None,
+    notes: tuple[str, ...] = (),
 ) -> MemoryPlan:
     """Predict the memory of one training step on ``batch_size`` windows of ``window`` frames.
 
@@ -244,6 +222,8 @@ def plan_memory(
     ``"camera_head*"``, ``"depth_head"``); ``frozen`` patterns are taken back out (a recipe's
     ``freeze.train`` / ``freeze.freeze``). A pattern matching nothing is a :class:`ConfigError`.
     The track head's parameters are counted, its activations are not (the GPA objective never runs it).
+    ``device`` (``cuda`` or ``cpu``) picks the optimizer's implementation (:func:`optimizer_step_bytes`);
+    ``optimizer_groups`` are the parameter names of each optimizer group (default: one group).
     """
     if precision not in PRECISIONS:
         raise ConfigError(f"plan precision {precision!r} unknown; expected one of {PRECISIONS}")
@@ -256,7 +236,7 @@ def plan_memory(
     if image_hw[0] % patch or image_hw[1] % patch:
         raise ConfigError(f"plan image_hw {tuple(image_hw)} is not a multiple of the patch size {patch}")
     params = _parameters(config)
-    trainable_names = {n for n in trainable_parameters(params, trainable, frozen) if params[n][1]}
+    trainable_names = _trainable_names(config, tuple(trainable), tuple(frozen))
     total_params = sum(c for c, _ in params.values())
     trainable_count = sum(params[n][0] for n in trainable_names)
     trainable_units = {_unit_of(n, config) for n in trainable_names}
@@ -269,6 +249,10 @@ def plan_memory(
     breakdown: dict[str, int] = {}
     units = _units(config)
     first = next((i for i, u in enumerate(units) if u in trainable_units), len(units))
+    unit_sizes: dict[str, int] = {}
+    for name, (count, _) in params.items():
+        unit = _unit_of(name, config)
+        unit_sizes[unit] = unit_sizes.get(unit, 0) + count
     grad_flow_params = 0
     recompute = 0
     for unit in units[first:]:
@@ -295,7 +279,7 @@ def plan_memory(
             breakdown[unit] = full
         elif unit == "aggregator.patch_embed.stem" and is_trainable:
             breakdown[unit] = _FP32 * frames * 3 * image_hw[0] * image_hw[1]
-        grad_flow_params += sum(c for n, (c, _) in params.items() if _unit_of(n, config) == unit)
+        grad_flow_params += unit_sizes.get(unit, 0)
     if recompute:
         breakdown["checkpoint recompute"] = recompute
     kept_layers = len(config.head_layers())  # only the layers the heads read are stored
@@ -323,6 +307,9 @@ def plan_memory(
     if mixed:
         activations += 2 * grad_flow_params  # bf16 weight casts saved for backward
         breakdown["bf16 weight copies"] = 2 * grad_flow_params
+    groups = optimizer_groups if optimizer_groups is not None else [sorted(trainable_names)]
+    group_sizes = [sum(params[n][0] for n in group if n in trainable_names) for group in groups]
+    largest = max((params[n][0] for n in trainable_names), default=0)
     return MemoryPlan(
         parameters=_FP32 * total_params,
         gradients=_FP32 * trainable_count,
@@ -331,42 +318,8 @@ def plan_memory(
         trainable_parameters=trainable_count,
         total_parameters=total_params,
         breakdown=breakdown,
-    )
-
-
-def plan_recipe(recipe: Recipe, *, preset: str | None = None) -> MemoryPlan:
-    """:func:`plan_memory` of a recipe's training step: its trainable set, window, size and precision.
-
-    The network is the named ``preset`` (``vggt-1b``, ``tiny``) or the recipe's ``backbone.source``,
-    whose config is read from the checkpoint header (no weights are loaded).
-    """
-    from gpa_adapt.adapt.network import GPA_HEADS, resolve_source
-    from gpa_adapt.backbone import read_checkpoint_config
-
-    source = recipe.backbone.source
-    if preset is None and isinstance(source, str) and source.startswith("preset:"):
-        preset = source.split(":", 1)[1]
-    if preset is not None:
-        config = VGGTConfig.preset(preset).with_heads(GPA_HEADS)
-    else:
-        path = resolve_source(source)
-        if not Path(path).exists():
-            raise ConfigError(
-                f"backbone.source {source!r} does not exist; point it at your checkpoint or plan for a "
-                "named architecture with --preset vggt-1b"
-            )
-        config = read_checkpoint_config(path)
-        config = config.with_heads([h for h in GPA_HEADS if h in config.heads])
-    size = recipe.data.resize if isinstance(recipe.data.resize, list | tuple) else recipe.eval.resize
-    if not size:
-        raise ConfigError("the recipe sets no data.resize [H, W]; add data.resize=[154,518] to plan")
-    return plan_memory(
-        config,
-        list(recipe.freeze.train),
-        frozen=list(recipe.freeze.freeze),
-        window=int(recipe.data.window),
-        image_hw=(int(size[0]), int(size[1])),
-        batch_size=int(recipe.data.batch_size),
-        precision=str(recipe.trainer.precision or "32-true"),
-        checkpointing=bool(recipe.optim.activation_checkpointing),
+        optimizer_step=optimizer_step_bytes(optimizer, device, group_sizes, largest),
+        device=device,
+        precision=precision,
+        notes=tuple(notes),
     )

@@ -4,11 +4,12 @@ warning, with the measured cost, when bf16 autocast is slower than fp32 on this 
 bf16 autocast pays on GPUs with bf16 units (Ampere and later) and on CPUs with native bf16 matmuls
 (AVX512-BF16, AMX); elsewhere the CPU emulates them, and a VGGT-1B forward can run several times
 slower than in fp32 (5.5x was measured on a 2-core CPU without them). ``auto`` therefore means
-``bf16-mixed`` on a bf16 GPU, ``16-mixed`` on an older GPU, ``bf16-mixed`` on a CPU whose bf16 is
-native *and* measured faster, and ``32-true`` everywhere else. An explicit bf16 precision is kept as
-asked, but on a CPU it is measured once per process (:func:`cpu_bf16_cost`: a VGGT-width block,
-forward and backward, in both precisions, well under a second) and a slowdown is logged once with
-the numbers and the way out.
+``bf16-mixed`` on a bf16 GPU, ``16-mixed`` on an older GPU, ``bf16-mixed`` on a CPU that reports
+native bf16 and ``32-true`` everywhere else (a rule of the hardware, not of a timing, so the same
+machine always makes the same choice). A bf16 precision on a CPU, asked for or chosen by ``auto``,
+is measured once per process (:func:`cpu_bf16_cost`: a VGGT-width block, forward and backward, in
+both precisions, about a second) and a slowdown beyond timing noise is logged once with the numbers
+and the way out.
 """
 
 from __future__ import annotations
@@ -56,7 +57,7 @@ LIGHTNING_PRECISIONS = (
     "transformer-engine-float16",
 )
 _BF16 = ("bf16-mixed", "bf16-true", "bf16")
-_SLOWER = 1.1  # a bf16 slowdown above this is reported (timing noise stays below it)
+_SLOWER = 1.25  # a bf16 slowdown above this is reported (timing noise on a busy CPU stays below it)
 
 
 @dataclass(frozen=True)
@@ -157,10 +158,7 @@ def resolve_precision(precision: str | int | None, device: str) -> tuple[str, st
     if device == "cpu":
         if not cpu_has_native_bf16():
             return "32-true", "auto: this CPU has no native bf16 (AVX512-BF16 / AMX)"
-        cost = cpu_bf16_cost()
-        if cost.slowdown > 1 / _SLOWER:
-            return "32-true", f"auto: bf16 is not faster here; {cost.describe()}"
-        return "bf16-mixed", f"auto: {cost.describe()}"
+        return "bf16-mixed", "auto: this CPU has native bf16 (AVX512-BF16 / AMX)"
     return "32-true", f"auto: fp32 on {device}"
 
 

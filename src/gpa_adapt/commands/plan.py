@@ -20,9 +20,23 @@ ARGUMENTS = (
     arg("--inference", action="store_true", help="plan one no-grad inference window instead"),
     arg("--window", type=int, help="--inference: frames per window"),
     arg("--max-window", action="store_true", help="--inference: print the longest window that fits --memory"),
-    arg("--memory", help="--inference --max-window: budget such as 80GiB, 24GB or 512MiB"),
+    arg(
+        "--memory",
+        help="budget such as 24GiB, 80GB or 512MiB: with --recipe, the longest training window and the "
+        "sizes and settings that fit; with --inference --max-window, the longest inference window",
+    ),
+    arg(
+        "--device",
+        choices=("cuda", "cpu"),
+        help="plan for a GPU (cuda) or this machine's CPU (default: the recipe's trainer.accelerator, "
+        "else cuda); it sets the optimizer implementation and what trainer.precision=auto becomes",
+    ),
     arg("--size", type=parse_size, default=(154, 518), help="--inference: HEIGHTxWIDTH (default 154x518)"),
-    arg("--precision", default="bf16", help="--inference: bf16 (bf16-mixed autocast, default) or fp32"),
+    arg(
+        "--precision",
+        help="--inference: bf16 (bf16-mixed autocast), fp32 or auto (default: the --recipe's "
+        "trainer.precision, else bf16), resolved for --device as predict resolves it",
+    ),
     arg(
         "--heads",
         default="camera,depth",
@@ -41,9 +55,14 @@ def run(args: argparse.Namespace) -> int:
         return _inference(args)
     if not args.recipe:
         raise ConfigError("plan needs --recipe R (a training step) or --inference (a no-grad window)")
-    from gpa_adapt.plan import plan_recipe
+    from gpa_adapt.plan_fit import budget_report, plan_recipe
+    from gpa_adapt.plan_inference import parse_memory
 
-    print(plan_recipe(recipe_from_args(args), preset=args.preset).format())
+    recipe = recipe_from_args(args)
+    if args.memory is not None:
+        print(budget_report(recipe, parse_memory(args.memory), preset=args.preset, device=args.device))
+        return 0
+    print(plan_recipe(recipe, preset=args.preset, device=args.device).format())
     return 0
 
 
@@ -58,14 +77,36 @@ def _inference(args: argparse.Namespace) -> int:
     heads = [h for h in args.heads.split(",") if h and h != "none"]
     config = VGGTConfig.preset(args.preset or "vggt-1b").with_heads(heads)
     memory = parse_memory(args.memory) if args.memory is not None else None
+    precision, note = _inference_precision(args)
+    if note:
+        print(f"precision: {precision} ({note})")
     print(
         inference_plan_report(
             config,
             args.size,
-            args.precision,
+            precision,
             window=args.window,
             memory_bytes=memory,
             keep_all_layers=args.all_layers,
         )
     )
     return 0
+
+
+def _inference_precision(args: argparse.Namespace) -> tuple[str, str]:
+    """``--precision``, else the recipe's ``trainer.precision``, else bf16; ``auto`` resolved for the
+    device (``16-mixed`` is planned as bf16: the same 2-byte tensors)."""
+    from gpa_adapt.precision import device_of_accelerator, resolve_precision
+
+    precision = args.precision
+    device = args.device
+    if args.recipe:
+        recipe = recipe_from_args(args)
+        precision = precision or recipe.trainer.precision
+        device = device or device_of_accelerator(recipe.trainer.accelerator or "cuda")
+    aliases = {"bf16": "bf16-mixed", "fp32": "32-true", "32": "32-true"}
+    precision = aliases.get(str(precision or "bf16"), str(precision or "bf16"))
+    resolved, note = resolve_precision(precision, device or "cuda")
+    if resolved == "16-mixed":
+        return "bf16", note
+    return resolved, note
