@@ -59,7 +59,7 @@ def test_plan_for_a_budget_names_the_longest_window_at_each_size(capsys):
     out = capsys.readouterr().out
     assert "memory budget 25.77 GB (24.00 GiB)" in out and "training step on cuda, bf16-mixed" in out
     rows = {line.split()[0]: line.split() for line in out.splitlines() if line[:3].isdigit()}
-    assert list(rows)[0] == "518x518" and "154x518" in rows
+    assert next(iter(rows)) == "518x518" and "154x518" in rows
     recipe = load_recipe("kitti")
     budget = 24 * 2**30
     for size, row in rows.items():
