@@ -6,12 +6,13 @@
   next to :func:`gpa_adapt.plan_inference.plan_inference_memory`'s peak (which models the unmerged
   lean path; merging shrinks attention, not the stored layers).
 * Training: one AdamW(fused) step on camera + depth heads, heads + global blocks, and everything
-  (with and without activation checkpointing), and the ``kitti`` recipe's own step (its trainable
-  set, window, size, precision and checkpointing), loss = the GPA objective (``GPALoss``) on the
+  (with and without activation checkpointing), loss = the GPA objective (``GPALoss``) on the
   network's own depth / poses / intrinsics (a depth + pose surrogate if it is unavailable; the
-  table says which). Peak = ``torch.cuda.max_memory_allocated`` of the steady-state step, printed
-  next to :func:`gpa_adapt.plan.plan_memory`'s ``peak`` (``gpa-adapt plan --recipe kitti --preset
-  vggt-1b`` for the recipe row).
+  table says which), next to :func:`gpa_adapt.plan.plan_memory`'s ``peak``; then the ``kitti``
+  recipe's own step at S = 10, 518x518 and 154x518 (bf16-mixed): ``GPAModule`` under Lightning
+  with the recipe's trainable set, optimizer groups, checkpointing and clipping on a rendered
+  sequence (:func:`recipe_step`), next to ``gpa-adapt plan --recipe kitti --preset vggt-1b`` for
+  the same overrides. Peak = ``torch.cuda.max_memory_allocated`` of the steady-state steps.
 
     python benchmarks/gpu_check.py                         # CUDA, VGGT-1B (a few minutes on an H100)
     python benchmarks/gpu_check.py --device cpu --smoke    # tiny preset, logic check on CPU (seconds)
@@ -22,10 +23,12 @@ from __future__ import annotations
 import argparse
 import contextlib
 import json
+import math
 import time
 from pathlib import Path
 
 import torch
+from lightning.pytorch.callbacks import Callback
 
 from gpa_adapt.adapt.params import trainable_parameters
 from gpa_adapt.backbone import VGGTConfig, build_vggt, pose_encoding_to_extri_intri
@@ -151,6 +154,106 @@ def training_step(model, device, hw, frames, trainable, checkpointing, bf16, ste
     return result
 
 
+def _recipe_overrides(preset, hw, window, device, precision) -> list[str]:
+    """The kitti recipe at ``hw`` on a rendered sequence: only data, device and precision change."""
+    h, w = hw
+    return [
+        f"backbone.source=preset:{preset}",
+        f"data.train=[synth:urban?frames={window + 2}&seed=5&size={h}x{w}]",
+        f"data.resize=[{h},{w}]",
+        f"data.window={window}",
+        "data.num_workers=0",
+        "eval.sequences=[]",
+        f"trainer.precision={precision}",
+        f"trainer.accelerator={'gpu' if device.type == 'cuda' else 'cpu'}",
+        "trainer.devices=1",
+    ]
+
+
+class _StepTimer(Callback):
+    """Lightning callback: seconds and peak allocated bytes of every step after the first."""
+
+    def __init__(self, device: torch.device) -> None:
+        super().__init__()
+        self.device = device
+        self.seconds: list[float] = []
+        self.losses: list[float] = []
+        self.peak: int | None = None
+        self._start = 0.0
+
+    def on_train_batch_start(self, trainer, pl_module, batch, batch_idx) -> None:
+        _sync(self.device)
+        if batch_idx == 1 and self.device.type == "cuda":
+            torch.cuda.reset_peak_memory_stats(self.device)
+        self._start = time.perf_counter()
+
+    def on_train_batch_end(self, trainer, pl_module, outputs, batch, batch_idx) -> None:
+        _sync(self.device)
+        if batch_idx >= 1:
+            self.seconds.append(time.perf_counter() - self._start)
+        self.losses.append(float(outputs["loss"]))
+        if self.device.type == "cuda":
+            self.peak = torch.cuda.max_memory_allocated(self.device)
+
+
+def recipe_step(overrides: list[str], device: torch.device, steps: int) -> dict:
+    """The ``kitti`` recipe's own training step: ``GPAModule`` (GPA loss, its heads, its optimizer
+    groups, activation checkpointing) under Lightning with the recipe's precision and clipping.
+
+    Peak = ``torch.cuda.max_memory_allocated`` of the steps after the first (the optimizer state
+    exists), next to ``gpa-adapt plan`` of the same overrides (``plan_recipe``). No checkpoint is
+    written (an 11 GB ``last.ckpt`` would cost more time than the steps).
+    """
+    import lightning as L
+
+    from gpa_adapt.adapt import GPAModule
+    from gpa_adapt.adapt.run import SequenceCache, build_datamodule
+    from gpa_adapt.plan_fit import plan_recipe
+    from gpa_adapt.precision import run_precision
+
+    recipe = load_recipe("kitti", overrides)
+    plan = plan_recipe(recipe)
+    timer = _StepTimer(device)
+    kwargs = recipe.trainer.trainer_kwargs()
+    kwargs.update(
+        max_steps=steps,
+        precision=run_precision(recipe.trainer)[0],
+        logger=False,
+        enable_checkpointing=False,
+        enable_progress_bar=False,
+        enable_model_summary=False,
+        num_sanity_val_steps=0,
+    )
+    torch.manual_seed(0)
+    try:
+        module = GPAModule.from_backbone(recipe.backbone.source, recipe)
+        L.Trainer(callbacks=[timer], **kwargs).fit(
+            module, datamodule=build_datamodule(recipe, SequenceCache())
+        )
+        result = {
+            "step_s": sum(timer.seconds) / max(len(timer.seconds), 1),
+            "peak_bytes": timer.peak,
+            "loss": "GPALoss" if all(map(math.isfinite, timer.losses)) else "non-finite",
+        }
+    except torch.OutOfMemoryError:
+        result = {"step_s": float("nan"), "peak_bytes": None, "loss": "OOM"}
+    finally:
+        if device.type == "cuda":
+            torch.cuda.empty_cache()
+    return {
+        **result,
+        "plan_peak_bytes": plan.peak,
+        "plan_total_bytes": plan.total,
+        "precision": plan.precision,
+    }
+
+
+def _write(path: str | None, rows: list[dict]) -> None:
+    """The rows so far as JSON (written after every case, so a cut-off run keeps what it measured)."""
+    if path:
+        Path(path).write_text(json.dumps(rows, indent=1))
+
+
 def _reset_grad_flags(model) -> None:
     for p in model.parameters():
         p.requires_grad_(True)
@@ -171,15 +274,16 @@ def main(argv: list[str] | None = None) -> list[dict]:
     precision = "bf16-mixed" if bf16 else "32-true"
     recipe = load_recipe("kitti")
     if args.smoke:
-        config = VGGTConfig.preset("tiny").with_heads(["camera", "depth"])
+        preset = "tiny"
         inference = [((28, 42), 2), ((28, 42), 6), ((42, 42), 2)]
         frames, iters, steps, train_hw = 4, 1, 1, (28, 42)
-        recipe_window, recipe_hw = 4, (28, 42)
+        recipe_window, recipe_sizes = 4, [(42, 42), (28, 42)]
     else:
-        config = VGGTConfig.preset("vggt-1b").with_heads(["camera", "depth"])
+        preset = "vggt-1b"
         inference = [((154, 518), 10), ((154, 518), 100), ((154, 518), 200), ((518, 518), 10)]
         frames, iters, steps, train_hw = 10, 3, 2, (154, 518)
-        recipe_window, recipe_hw = int(recipe.data.window), tuple(int(v) for v in recipe.data.resize)
+        recipe_window, recipe_sizes = int(recipe.data.window), [(518, 518), (154, 518)]
+    config = VGGTConfig.preset(preset).with_heads(["camera", "depth"])
     torch.manual_seed(0)
     with torch.device(device):
         model = build_vggt(config).eval()
@@ -229,49 +333,25 @@ def main(argv: list[str] | None = None) -> list[dict]:
             }
         )
         print(f"train {name} ckpt={checkpointing}: {r['step_s']:.3f} s ({r['loss']})", flush=True)
-    # the kitti recipe's own step, planned exactly as `gpa-adapt plan --recipe kitti --preset vggt-1b`
-    kitti = {
-        "trainable": list(recipe.freeze.train),
-        "frozen": list(recipe.freeze.freeze),
-        "checkpointing": bool(recipe.optim.activation_checkpointing),
-    }
-    r = training_step(
-        model,
-        device,
-        recipe_hw,
-        recipe_window,
-        kitti["trainable"],
-        kitti["checkpointing"],
-        bf16,
-        steps,
-        frozen=kitti["frozen"],
-    )
-    plan = plan_memory(
-        config,
-        kitti["trainable"],
-        frozen=kitti["frozen"],
-        window=recipe_window,
-        image_hw=recipe_hw,
-        batch_size=int(recipe.data.batch_size),
-        precision=str(recipe.trainer.precision) if bf16 else "32-true",
-        checkpointing=kitti["checkpointing"],
-    )
-    rows.append(
-        {
-            "kind": "train",
-            "trainable": "kitti recipe",
-            "checkpointing": kitti["checkpointing"],
-            "image": f"{recipe_hw[1]}x{recipe_hw[0]}",
-            "frames": recipe_window,
-            **r,
-            "plan_peak_bytes": plan.peak,
-            "plan_total_bytes": plan.total,
-        }
-    )
-    print(f"train kitti recipe: {r['step_s']:.3f} s ({r['loss']})", flush=True)
     _reset_grad_flags(model)
-    if args.out:
-        Path(args.out).write_text(json.dumps(rows, indent=1))
+    del model  # the recipe steps build their own network; its peak must not count this one
+    if device.type == "cuda":
+        torch.cuda.empty_cache()
+    for hw in recipe_sizes:
+        r = recipe_step(_recipe_overrides(preset, hw, recipe_window, device, precision), device, steps + 1)
+        rows.append(
+            {
+                "kind": "train",
+                "trainable": "kitti recipe",
+                "checkpointing": True,
+                "image": f"{hw[1]}x{hw[0]}",
+                "frames": recipe_window,
+                **r,
+            }
+        )
+        print(f"train kitti recipe {hw[1]}x{hw[0]}: {r['step_s']:.3f} s ({r['loss']})", flush=True)
+        _write(args.out, rows)
+    _write(args.out, rows)
     gib = 2**30
     print(f"\ndevice: {torch.cuda.get_device_name(device) if device.type == 'cuda' else 'cpu'}, {precision}")
     print(f"{'inference':<28}{'FPS':>8}{'window s':>10}{'peak GiB':>10}{'plan GiB':>10}")

@@ -23,14 +23,17 @@ def test_gpu_check_smoke_mode_runs_every_case_on_cpu(tmp_path):
         for merging in (False, True)
     }
     assert all(r["fps"] > 0 and r["plan_peak_bytes"] > 0 for r in inference)
-    train = {(r["trainable"], r["checkpointing"]): r for r in rows if r["kind"] == "train"}
+    train = {(r["trainable"], r["checkpointing"], r["image"]): r for r in rows if r["kind"] == "train"}
     assert set(train) == {
-        ("heads", False),
-        ("heads+global", False),
-        ("full", False),
-        ("full", True),
-        ("kitti recipe", True),
+        ("heads", False, "42x28"),
+        ("heads+global", False, "42x28"),
+        ("full", False, "42x28"),
+        ("full", True, "42x28"),
+        ("kitti recipe", True, "42x42"),
+        ("kitti recipe", True, "42x28"),
     }
+    recipe_rows = [r for r in train.values() if r["trainable"] == "kitti recipe"]
+    assert all(r["frames"] == 4 and r["precision"] == "32-true" for r in recipe_rows)
     assert all(
         r["loss"] == "GPALoss" and r["step_s"] > 0 and r["plan_peak_bytes"] > 0 for r in train.values()
     )
