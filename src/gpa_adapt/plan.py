@@ -61,6 +61,7 @@ __all__ = [
     "dpt_activation_bytes",
     "max_inference_window",
     "optimizer_step_bytes",
+    "parameter_table",
     "parse_memory",
     "plan_inference_memory",
     "plan_memory",
@@ -176,9 +177,12 @@ def _unit_of(name: str, config: VGGTConfig) -> str:
     return "aggregator.tokens"
 
 
-def _parameters(config: VGGTConfig) -> dict[str, tuple[int, bool]]:
+def parameter_table(config: VGGTConfig) -> dict[str, tuple[int, bool]]:
     """``{name: (numel, requires_grad)}`` of a meta-device model (cached per config)."""
     return _parameters_of(json.dumps(config.to_dict(), sort_keys=True))
+
+
+_parameters = parameter_table  # the rehearsal running now imports the old name
 
 
 def _trainable_names(config: VGGTConfig, train: tuple[str, ...], frozen: tuple[str, ...]) -> frozenset[str]:
@@ -235,7 +239,7 @@ def plan_memory(
     patch = agg.patch_size
     if image_hw[0] % patch or image_hw[1] % patch:
         raise ConfigError(f"plan image_hw {tuple(image_hw)} is not a multiple of the patch size {patch}")
-    params = _parameters(config)
+    params = parameter_table(config)
     trainable_names = _trainable_names(config, tuple(trainable), tuple(frozen))
     total_params = sum(c for c, _ in params.values())
     trainable_count = sum(params[n][0] for n in trainable_names)

@@ -16,7 +16,7 @@ from pathlib import Path
 
 from gpa_adapt.backbone.config import VGGTConfig
 from gpa_adapt.errors import ConfigError
-from gpa_adapt.plan import PRECISIONS, MemoryPlan, _parameters, plan_memory
+from gpa_adapt.plan import PRECISIONS, MemoryPlan, parameter_table, plan_memory
 from gpa_adapt.recipe import Recipe
 
 __all__ = ["budget_report", "largest_window", "plan_recipe", "recipe_device", "recipe_network_config"]
@@ -138,7 +138,7 @@ def _groups_of(key: str) -> tuple[tuple[str, ...], ...]:
     from gpa_adapt.recipe import INIT_MODES, OptimSection, ParamGroupSection
 
     spec = json.loads(key)
-    names = list(_parameters(VGGTConfig.from_dict(spec["config"])))
+    names = list(parameter_table(VGGTConfig.from_dict(spec["config"])))
     trainable = trainable_parameters(names, spec["freeze"]["train"], spec["freeze"]["freeze"])
     reinit = INIT_MODES[spec["init"]] if spec["reinit"] is None else spec["reinit"]
     fresh = match_parameters(names, list(reinit), "backbone.reinit") if reinit else set()
@@ -211,6 +211,7 @@ def budget_report(
         base.format().splitlines()[0],
         *[line for line in base.format().splitlines()[1:] if line.startswith("  ")],
         f"without activations: parameters, gradients, optimizer state and step {fixed / 2**30:.2f} GiB",
+        "(tensor bytes; on a GPU leave about 1 GiB for the CUDA context and the allocator's slack)",
         f"{'size':<12}{'window':>8}{'peak GiB':>10}",
     ]
     for hw in _sizes(recipe, size):
@@ -232,7 +233,7 @@ def budget_report(
             f"a window of {own} also needs loss.sampling.num_anchors={own} (the recipe has {anchors})"
         )
     lines.append(f"other settings at {size[0]}x{size[1]}:")
-    names = list(_parameters(recipe_network_config(recipe, preset, config)))
+    names = list(parameter_table(recipe_network_config(recipe, preset, config)))
     for label, extra in _ALTERNATIVES:
         changed = load_recipe(recipe, extra, check_components=False)
         if changed.freeze == recipe.freeze and changed.optim == recipe.optim:
