@@ -105,3 +105,18 @@ def test_plan_for_a_budget_too_small_and_for_this_cpu(capsys):
     )
     out = capsys.readouterr().out
     assert out.startswith("training step on cpu, 32-true") and "optimizer step" in out
+
+
+def test_inference_plan_follows_the_recipe_precision_and_device(capsys, monkeypatch):
+    from gpa_adapt import precision
+
+    assert main(["plan", "--inference", "--recipe", "tiny", "--window", "4", "--size", "28x56"]) == 0
+    assert "inference window 4 frames at 28x56, 32-true, no grad" in capsys.readouterr().out
+    monkeypatch.setattr(precision, "cpu_has_native_bf16", lambda: False)
+    argv = ["plan", "--inference", "--preset", "vggt-1b", "--window", "4", "--precision", "auto"]
+    assert main([*argv, "--device", "cpu"]) == 0
+    out = capsys.readouterr().out
+    assert out.startswith("precision: 32-true (auto: this CPU has no native bf16")
+    assert "inference window 4 frames at 154x518, 32-true" in out
+    assert main(argv) == 0  # for a GPU: bf16
+    assert "154x518, bf16-mixed, no grad" in capsys.readouterr().out

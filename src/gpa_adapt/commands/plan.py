@@ -15,7 +15,7 @@ ARGUMENTS = (
     arg(
         "--preset",
         help="plan for a named architecture (vggt-1b, tiny) instead of backbone.source "
-        "(--inference: default vggt-1b)",
+        "(--inference without --recipe: default vggt-1b)",
     ),
     arg("--inference", action="store_true", help="plan one no-grad inference window instead"),
     arg("--window", type=int, help="--inference: frames per window"),
@@ -75,7 +75,12 @@ def _inference(args: argparse.Namespace) -> int:
     if not (by_window or by_memory):
         raise ConfigError("plan --inference needs --window N, or --max-window with --memory SIZE")
     heads = [h for h in args.heads.split(",") if h and h != "none"]
-    config = VGGTConfig.preset(args.preset or "vggt-1b").with_heads(heads)
+    if args.recipe and not args.preset:  # the recipe's own network (its checkpoint header)
+        from gpa_adapt.plan_fit import recipe_network_config
+
+        config = recipe_network_config(recipe_from_args(args)).with_heads(heads)
+    else:
+        config = VGGTConfig.preset(args.preset or "vggt-1b").with_heads(heads)
     memory = parse_memory(args.memory) if args.memory is not None else None
     precision, note = _inference_precision(args)
     if note:
