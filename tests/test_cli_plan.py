@@ -6,7 +6,8 @@ from gpa_adapt.adapt.optim import group_parameter_names
 from gpa_adapt.adapt.params import trainable_parameters
 from gpa_adapt.backbone import VGGTConfig, build_vggt
 from gpa_adapt.cli import main
-from gpa_adapt.plan import plan_memory
+from gpa_adapt.losses import GPALoss
+from gpa_adapt.plan import LossShape, plan_memory
 from gpa_adapt.recipe import load_recipe
 
 
@@ -31,7 +32,9 @@ def test_plan_of_the_demo_checkpoint_equals_plan_memory_of_its_config(capsys):
         checkpointing=recipe.optim.activation_checkpointing,
         device="cpu",
         optimizer_groups=groups,
+        loss=LossShape.of(GPALoss.from_config(recipe.loss or None).pairs(recipe.data.window)),
     )
+    assert expected.breakdown["loss"] > 0
     assert printed.strip() == expected.format().strip()
 
 

@@ -8,6 +8,7 @@ import subprocess
 import sys
 
 import pytest
+import torch
 
 from gpa_adapt.backbone import VGGTConfig, build_vggt
 from gpa_adapt.backbone.config import AggregatorConfig, CameraHeadConfig, DinoConfig, DPTHeadConfig
@@ -179,3 +180,51 @@ def test_bad_inputs_name_the_value():
         plan_memory(config, HEADS, window=2, image_hw=(28, 28), precision="fp8")
     with pytest.raises(ConfigError, match="patch size"):
         plan_memory(config, HEADS, window=2, image_hw=(30, 28))
+
+
+def _loss_peak(frames: int, anchors: int, hw: tuple[int, int]) -> tuple[int, int]:
+    """``(bytes, pairs)``: the CPU allocator's high-water mark of the GPA loss's forward (its
+    peak: the backward only frees from there) over tensors made before it, and the window's pairs."""
+    from torch.profiler import ProfilerActivity, profile
+
+    from gpa_adapt.losses import GPALoss
+
+    torch.manual_seed(0)
+    loss = GPALoss.from_config({"sampling": {"num_anchors": anchors}})
+    h, w = hw
+    poses = torch.eye(4).repeat(1, frames, 1, 1)
+    poses[0, :, 2, 3] = 0.4 * torch.arange(frames)
+    batch = {
+        "images": torch.rand(1, frames, 3, h, w),
+        "depth": (4 + torch.rand(1, frames, h, w)).requires_grad_(),
+        "conf": (1 + torch.rand(1, frames, h, w)).requires_grad_(),
+        "poses": poses.requires_grad_(),
+        "intrinsics": torch.tensor([[0.8 * w, 0, w / 2], [0, 0.8 * w, h / 2], [0, 0, 1.0]])[None],
+    }
+    with profile(activities=[ProfilerActivity.CPU], profile_memory=True) as prof:
+        out = loss(batch)
+    events = [e for e in prof.profiler.kineto_results.events() if e.name() == "[memory]"]
+    alive = peak = 0
+    for event in sorted(events, key=lambda e: e.start_ns()):
+        alive += event.nbytes()
+        peak = max(peak, alive)
+    del out
+    return peak, loss.pairs(frames).num_pairs
+
+
+def test_loss_term_matches_the_measured_loss():
+    """The loss's calibrated maps (fitted at 154x518 on S = 2..12 with 1..4 anchors) at a window
+    outside the fit; and the pairs plan_recipe reads from a recipe's loss."""
+    from gpa_adapt.plan import LossShape, loss_activation_bytes
+    from gpa_adapt.plan_fit import recipe_loss_shape
+    from gpa_adapt.recipe import load_recipe
+
+    torch.set_num_threads(1)
+    measured, pairs = _loss_peak(6, 2, (154, 518))
+    assert pairs == 2 * 5 + 4 * 2
+    shape = LossShape(pairs, 6 * 5)  # six targets, at most five sources each (the anchors)
+    planned = loss_activation_bytes(6, shape.pairs, shape.group_cells, (154, 518))
+    assert 0.95 * measured < planned < 1.05 * measured, (planned, measured)
+    recipe = load_recipe("kitti", ["loss.sampling.num_anchors=2"])
+    assert recipe_loss_shape(recipe, 6) == shape
+    assert recipe_loss_shape(recipe, 1 + 1) == LossShape(2, 2)  # anchors capped at the window

@@ -18,7 +18,9 @@ Model of a step (what autograd keeps; verified against measured peaks in ``tests
   also keeps the inputs of its linears and LayerScales. With checkpointing a block keeps only its
   input, plus one block's full set while it is recomputed. The DPT heads keep full-resolution maps
   (dominant at 518x518); the aggregator's outputs ``(B, S, P, 2*dim)`` of the layers the heads read
-  (``VGGTConfig.head_layers``) are alive at the end of the forward. In ``bf16-mixed`` the CUDA
+  (``VGGTConfig.head_layers``) are alive at the end of the forward, and so is what the GPA loss keeps
+  (full-resolution maps per frame, per pair and per grouping cell; :func:`loss_activation_bytes`).
+  In ``bf16-mixed`` the CUDA
   autocast dtypes are assumed (linears and SDPA in bf16, LayerNorms and the residual stream in
   fp32, heads in fp32) plus bf16 copies of the weights that take part in backward.
 
@@ -46,7 +48,8 @@ import torch
 from gpa_adapt.adapt.params import trainable_parameters
 from gpa_adapt.backbone.config import VGGTConfig
 from gpa_adapt.errors import ConfigError
-from gpa_adapt.plan_activations import block_activation_bytes, dpt_activation_bytes
+from gpa_adapt.losses.sampling import PairSet
+from gpa_adapt.plan_activations import block_activation_bytes, dpt_activation_bytes, loss_activation_bytes
 from gpa_adapt.plan_inference import (
     InferencePlan,
     max_inference_window,
@@ -56,6 +59,7 @@ from gpa_adapt.plan_inference import (
 
 __all__ = [
     "InferencePlan",
+    "LossShape",
     "MemoryPlan",
     "block_activation_bytes",
     "dpt_activation_bytes",
@@ -72,6 +76,20 @@ PRECISIONS = ("bf16-mixed", "16-mixed", "32-true")
 OPTIMIZERS = {"adamw": 2, "adam": 2, "sgd": 0, "sgd-momentum": 1}
 _FP32 = 4
 _BLOCK_UNITS = ("aggregator.patch_embed.blocks.", "aggregator.frame_blocks.", "aggregator.global_blocks.")
+
+
+@dataclass(frozen=True)
+class LossShape:
+    """What the loss's memory depends on, per window: the (target, source) ``pairs`` and the
+    ``group_cells`` of their per-target grouping (``PairSet.group_pairs.numel()``)."""
+
+    pairs: int
+    group_cells: int
+
+    @classmethod
+    def of(cls, pair_set: PairSet) -> LossShape:
+        """From the loss's :class:`~gpa_adapt.losses.sampling.PairSet` of a window."""
+        return cls(pair_set.num_pairs, int(pair_set.group_pairs.numel()))
 
 
 @dataclass(frozen=True)
@@ -219,6 +237,7 @@ def plan_memory(
     device: str = "cuda",
     optimizer_groups: list[list[str]] | None = None,
     notes: tuple[str, ...] = (),
+    loss: LossShape | None = None,
 ) -> MemoryPlan:
     """Predict the memory of one training step on ``batch_size`` windows of ``window`` frames.
 
@@ -228,6 +247,8 @@ def plan_memory(
     The track head's parameters are counted, its activations are not (the GPA objective never runs it).
     ``device`` (``cuda`` or ``cpu``) picks the optimizer's implementation (:func:`optimizer_step_bytes`);
     ``optimizer_groups`` are the parameter names of each optimizer group (default: one group).
+    ``loss`` adds what the GPA objective keeps for backward (:func:`loss_activation_bytes`; None:
+    the network alone, as ``tests/test_plan.py`` measures it).
     """
     if precision not in PRECISIONS:
         raise ConfigError(f"plan precision {precision!r} unknown; expected one of {PRECISIONS}")
@@ -307,6 +328,8 @@ def plan_memory(
         head = getattr(config, name)
         if head is not None and (backbone_grad or name in trainable_units):
             breakdown[name] = dpt_activation_bytes(head, frames, grid, image_hw, name in trainable_units)
+    if loss is not None:
+        breakdown["loss"] = loss_activation_bytes(window, loss.pairs, loss.group_cells, image_hw, batch_size)
     activations = sum(breakdown.values())
     if mixed:
         activations += 2 * grad_flow_params  # bf16 weight casts saved for backward

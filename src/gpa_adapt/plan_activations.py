@@ -10,9 +10,20 @@ import math
 
 from gpa_adapt.backbone.config import DPTHeadConfig
 
-__all__ = ["block_activation_bytes", "dpt_activation_bytes"]
+__all__ = ["block_activation_bytes", "dpt_activation_bytes", "loss_activation_bytes"]
 
 _FP32 = 4
+# Full-resolution fp32 maps the GPA objective keeps for backward, per frame (image statistics of
+# the SSIM, confidence, smoothness), per pair (the warp: sampling grid, projected depth, warped
+# image, masks, SSIM and photometric maps, geometric difference) and per cell of the (target,
+# source) grouping the min-aggregation reduces over. Fitted to the measured CPU peak of the loss
+# alone (the end of its forward is its high-water mark) with the default terms at 154x518 over
+# S = 2..12 and 1..4 anchors: within 3.5 % of each. At small images short windows hold more per
+# pixel (up to 1.6x at 84x224 with S = 3: a part that does not scale with the image).
+# ``tests/test_plan.py`` checks a window outside the fit.
+_LOSS_MAPS_PER_FRAME = 25.6
+_LOSS_MAPS_PER_PAIR = 34.3
+_LOSS_MAPS_PER_GROUP_CELL = 2.2
 
 
 def block_activation_bytes(
@@ -87,3 +98,19 @@ def dpt_activation_bytes(
         always += feats * full
     per_frame = always + (weights if trainable else 0)
     return int(_FP32 * per_frame * images)
+
+
+def loss_activation_bytes(
+    frames: int, pairs: int, group_cells: int, image_hw: tuple[int, int], batch_size: int = 1
+) -> int:
+    """Bytes the GPA loss holds at the end of its forward for ``batch_size`` windows of ``frames``.
+
+    ``pairs`` is the number of (target, source) pairs of a window and ``group_cells`` the size of
+    its per-target grouping (targets x the most sources of one target), as
+    :class:`gpa_adapt.losses.sampling.PairSet` has them. Calibrated on the paper's default terms
+    (see the constants above); other terms or a custom objective change it.
+    """
+    maps = (
+        _LOSS_MAPS_PER_FRAME * frames + _LOSS_MAPS_PER_PAIR * pairs + _LOSS_MAPS_PER_GROUP_CELL * group_cells
+    )
+    return int(_FP32 * image_hw[0] * image_hw[1] * maps * batch_size)

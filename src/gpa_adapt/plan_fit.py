@@ -16,10 +16,17 @@ from pathlib import Path
 
 from gpa_adapt.backbone.config import VGGTConfig
 from gpa_adapt.errors import ConfigError
-from gpa_adapt.plan import PRECISIONS, MemoryPlan, parameter_table, plan_memory
+from gpa_adapt.plan import PRECISIONS, LossShape, MemoryPlan, parameter_table, plan_memory
 from gpa_adapt.recipe import Recipe
 
-__all__ = ["budget_report", "largest_window", "plan_recipe", "recipe_device", "recipe_network_config"]
+__all__ = [
+    "budget_report",
+    "largest_window",
+    "plan_recipe",
+    "recipe_device",
+    "recipe_loss_shape",
+    "recipe_network_config",
+]
 
 
 def recipe_network_config(
@@ -89,11 +96,12 @@ def plan_recipe(
             f"plan: trainer.precision={precision!r} is not modelled; it plans {list(PRECISIONS)}"
         )
     groups = _optimizer_groups(recipe, config)
+    window = int(window or recipe.data.window)
     return plan_memory(
         config,
         list(recipe.freeze.train),
         frozen=list(recipe.freeze.freeze),
-        window=int(window or recipe.data.window),
+        window=window,
         image_hw=(int(size[0]), int(size[1])),
         batch_size=int(recipe.data.batch_size),
         precision=precision,
@@ -101,7 +109,25 @@ def plan_recipe(
         device=device,
         optimizer_groups=groups,
         notes=notes,
+        loss=recipe_loss_shape(recipe, window),
     )
+
+
+def recipe_loss_shape(recipe: Recipe, window: int) -> LossShape:
+    """The pairs of the recipe's loss on a window of ``window`` frames (anchors capped at the window,
+    as a shorter window needs; :func:`budget_report` says so)."""
+    return _loss_shape(json.dumps(recipe.loss if recipe.loss else None, sort_keys=True, default=str), window)
+
+
+@functools.lru_cache(maxsize=256)
+def _loss_shape(loss_json: str, window: int) -> LossShape:
+    from gpa_adapt.losses import GPALoss
+    from gpa_adapt.losses.sampling import sample_pairs
+
+    sampling = dict(GPALoss.from_config(json.loads(loss_json)).sampling)
+    if sampling.get("num_anchors") and not sampling.get("anchors"):
+        sampling["num_anchors"] = min(int(sampling["num_anchors"]), window)
+    return LossShape.of(sample_pairs(window, **sampling))
 
 
 _HEIGHTS = (518, 392, 294, 224, 154)  # multiples of 14 at VGGT's width of 518
