@@ -519,13 +519,18 @@ def format_table(results: dict) -> str:
         f"{state['window']}, {state['host']['cpus']} CPUs, 1 thread, torch {state['host']['torch']}",
         f"command: {state['command']}",
         "",
-        f"{'what':<34}{'seconds':>9}{'tensor GiB':>12}{'plan GiB':>10}{'plan/meas':>10}"
-        f"{'RSS GiB':>9}{'anon GiB':>10}",
+        f"{'what':<34}{'seconds':>9}{'fwd GiB':>9}{'plan fwd':>9}{'tensor GiB':>12}{'plan GiB':>10}"
+        f"{'plan/meas':>10}{'RSS GiB':>9}{'anon GiB':>10}",
     ]
 
-    def row(label: str, record: dict, planned: Any = None) -> None:
+    def row(label: str, record: dict, planned: Any = None, activations: Any = None) -> None:
+        # plan fwd: what the step held at the end of its forward (parameters, and from step 2 on the
+        # optimizer state) plus the planned activations
+        forward = record["tracked_start"] + activations if activations is not None else None
         lines.append(
-            f"{label:<34}{record.get('seconds', 0):>9.1f}{_gib(record.get('tensor_peak')):>12}"
+            f"{label:<34}{record.get('seconds', 0):>9.1f}{_gib(record.get('tensor_peak_forward')):>9}"
+            f"{_gib(forward):>9}"
+            f"{_gib(record.get('tensor_peak')):>12}"
             f"{_gib(planned):>10}{_ratio(record.get('tensor_peak'), planned):>10}"
             f"{_gib(record.get('rss_peak')):>9}{_gib(record.get('anon_peak')):>10}"
         )
@@ -542,7 +547,13 @@ def format_table(results: dict) -> str:
         if name not in phases:
             continue
         for step in phases[name]["steps"]:
-            row(f"{label} {step['step']} (loss {step['loss']:.4f})", step, plan.get(key, {}).get("peak"))
+            planned = plan.get(key, {})
+            row(
+                f"{label} {step['step']} (loss {step['loss']:.4f})",
+                step,
+                planned.get("peak"),
+                planned.get("activations"),
+            )
         row(f"{label.split(',')[0]}: whole process", phases[name]["process"])
     if "export" in phases:
         row("export (whole process)", phases["export"])

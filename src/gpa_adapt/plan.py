@@ -155,7 +155,18 @@ class MemoryPlan:
         top = sorted(self.breakdown.items(), key=lambda kv: -kv[1])[:6]
         if top:
             lines.append("largest activation units: " + ", ".join(f"{k} {v / 2**30:.3f}" for k, v in top))
+        if self.device == "cpu":
+            lines.append(CPU_RSS_NOTE)
         return "\n".join(lines)
+
+
+CPU_RSS_NOTE = (
+    "(tensor bytes; a CPU run's RSS adds the Python runtime, about 0.4 GiB, and the freed blocks glibc\n"
+    " keeps in its heap: MALLOC_MMAP_THRESHOLD_=65536 returns them; see benchmarks/real_size.py)"
+)
+"""What a CPU plan says about RSS: the plan counts tensors; glibc's dynamic mmap threshold (raised
+to the largest block freed, up to 32 MiB) keeps freed activations and gradients in the heap, which
+measured 1.7 GiB above a 1.6 GiB tensor peak on a width-384 network (0.3 GiB with the setting)."""
 
 
 def optimizer_step_bytes(optimizer: str, device: str, group_sizes: list[int], largest_parameter: int) -> int:
