@@ -7,18 +7,20 @@ synthetic drives with stops: 118 m ATE from the chain, 6.2 m from the truth, sam
 is therefore built the way pose-graph initialisations are (Carlone et al., ICRA 2015), in three
 problems that each have one minimum: rotations by chordal relaxation
 (``gtsam.InitializePose3.computeOrientationsChordal``); log-scales (linear), which only weigh the
-scale measurements; then, given the rotations, translations and scales together (linear in both:
-``t_b - t_a - s_a R_a t_Z`` and ``s_b - s_Z s_a``, weighted with the scales of the second step), so that
-a loop's translation corrects a scale that a stop left unknown. LM on the full Sim(3) graph refines it.
+scale measurements; then translations given both (linear: ``t_b - t_a = s_a R_a t_Z``). Translations
+and scales together are linear too, but biased: every translation residual vanishes as the scales
+shrink towards 0, so that solve pulls the scales down (by a factor of three near the start of a
+4,500-frame drive). LM on the full Sim(3) graph refines the guess, the loops' translations included.
 
 **Solve.** Gaussian by default: wrong loops are removed before (by
 :mod:`~gpa_adapt.inference.loop_selection`) and after (by their residual: see
 :class:`~gpa_adapt.inference.PoseGraph`), so the loops that stay are trusted with the information
 their sigmas say. A robust kernel (Huber, Cauchy) and variance-component rescaling (each edge
 class's information scaled by its median whitened residual after a first solve, never up) are
-options, kept for the ablation of ``benchmarks/posegraph.py --ablate``: on clean loops they cost
-accuracy whenever the odometry's information is too high for its drift, because they hand the
-correction back to the odometry.
+options, kept for the ablation of ``benchmarks/posegraph.py --ablate``: with the edges' information
+right they change nothing there (the whitened residuals sit at their expected level, so rescaling
+never inflates and the kernel is rarely active) but take two to five times as long; where the
+odometry's information is too high for its drift they hand the correction back to the odometry.
 
 Why gtsam, not pypose (both measured on the KITTI 09 oracle of ``tests/test_inference_pose_graph.py``:
 227 windows, 8 true and 1 wrong loop edges, the same edges, rejection and solve, on this 2-core
