@@ -37,10 +37,10 @@ import torch
 
 from gpa_adapt.adapt import GPAModule
 from gpa_adapt.adapt.optim import build_optimizer
+from gpa_adapt.baselines import constant_velocity
 from gpa_adapt.geometry import rotation_angle, se3_inverse
-from gpa_adapt.geometry.sim3 import umeyama
 from gpa_adapt.losses import reverse_window_poses
-from gpa_adapt.metrics import depth_errors
+from gpa_adapt.metrics import depth_errors, window_pose_errors
 from gpa_adapt.synth import render_sequence
 
 TARGETS = {
@@ -124,21 +124,6 @@ def adapt(module: GPAModule, target: Target, part: str, steps: int, seed: int) -
     return curve
 
 
-def window_errors(poses: torch.Tensor, truth: torch.Tensor) -> tuple[float, float]:
-    """``(S, 4, 4)`` vs truth (frame 0 = I) -> (Sim(3) camera-centre RMSE, mean rotation error deg)."""
-    est, gt = poses[:, :3, 3].double(), truth[:, :3, 3].double()
-    aligned = umeyama(est, gt).apply_points(est)
-    centre = float(((aligned - gt) ** 2).sum(-1).mean().sqrt())
-    rel = poses[1:, :3, :3].double().transpose(-1, -2) @ truth[1:, :3, :3].double()
-    return centre, float(torch.rad2deg(rotation_angle(rel)).mean())
-
-
-def constant_velocity(length: int) -> torch.Tensor:
-    poses = torch.eye(4, dtype=torch.float64).repeat(length, 1, 1)
-    poses[:, 2, 3] = torch.arange(length, dtype=torch.float64)
-    return poses
-
-
 @torch.no_grad()
 def score(module: GPAModule, target: Target, window: int, stride: int = 3) -> dict[str, float]:
     """Per-window pose ratios to constant velocity / no rotation and depth AbsRel of ``module``."""
@@ -148,8 +133,8 @@ def score(module: GPAModule, target: Target, window: int, stride: int = 3) -> di
         idx = torch.arange(start, start + window)
         truth = se3_inverse(target.poses[idx[:1]]) @ target.poses[idx]
         pred = module.predict_window(target.images[idx], target.K)
-        t, r = window_errors(pred.poses, truth)
-        cv_t, _ = window_errors(constant_velocity(window), truth)
+        t, r = window_pose_errors(pred.poses, truth)
+        cv_t, _ = window_pose_errors(torch.from_numpy(constant_velocity(window)), truth)
         rows["t"].append(t)
         rows["r"].append(r)
         rows["cv_t"].append(cv_t)

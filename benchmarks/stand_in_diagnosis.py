@@ -36,9 +36,11 @@ import time
 import torch
 
 from gpa_adapt.adapt import GPAModule
+from gpa_adapt.baselines import constant_velocity
 from gpa_adapt.geometry import make_se3, rotation_angle, se3_inverse, so3_exp
 from gpa_adapt.geometry.sim3 import umeyama
 from gpa_adapt.losses import GPALoss
+from gpa_adapt.metrics import window_pose_errors
 from gpa_adapt.synth import render_sequence
 
 SIZE = (56, 168)
@@ -52,29 +54,14 @@ def render(target: tuple[str, str, int], frames: int = 60):
     return render_sequence(preset, frames, size=SIZE, seed=seed, route=route, stops=0)
 
 
-def window_errors(poses: torch.Tensor, truth: torch.Tensor) -> tuple[float, float]:
-    """``(S, 4, 4)`` poses vs truth (relative to frame 0) -> (Sim(3) centre RMSE, mean rot deg)."""
-    est, gt = poses[:, :3, 3].double(), truth[:, :3, 3].double()
-    aligned = umeyama(est, gt).apply_points(est)
-    centre = float(((aligned - gt) ** 2).sum(-1).mean().sqrt())
-    rel = poses[:, :3, :3].double().transpose(-1, -2) @ truth[:, :3, :3].double()
-    return centre, float(torch.rad2deg(rotation_angle(rel)).mean())
-
-
-def constant_velocity_window(length: int) -> torch.Tensor:
-    poses = torch.eye(4, dtype=torch.float64).repeat(length, 1, 1)
-    poses[:, 2, 3] = torch.arange(length, dtype=torch.float64)
-    return poses
-
-
 def per_window(module: GPAModule, seq, stride: int) -> dict[str, list[float]]:
     rows: dict[str, list[float]] = {"net_t": [], "net_r": [], "cv_t": [], "cv_r": []}
     for start in range(0, len(seq.images) - WINDOW + 1, stride):
         idx = torch.arange(start, start + WINDOW)
         truth = se3_inverse(seq.poses[idx[:1]]) @ seq.poses[idx]
         pred = module.predict_window(seq.images[idx])
-        for tag, poses in (("net", pred.poses), ("cv", constant_velocity_window(WINDOW))):
-            t, r = window_errors(poses, truth)
+        for tag, poses in (("net", pred.poses), ("cv", torch.from_numpy(constant_velocity(WINDOW)))):
+            t, r = window_pose_errors(poses, truth)
             rows[f"{tag}_t"].append(t)
             rows[f"{tag}_r"].append(r)
     return rows
@@ -87,7 +74,7 @@ def scale_agreement(module: GPAModule, seq, stride: int) -> dict[str, list[float
         idx = torch.arange(start, start + WINDOW)
         truth = se3_inverse(seq.poses[idx[:1]]) @ seq.poses[idx]
         pred = module.predict_window(seq.images[idx], seq.K.float())
-        t, r = window_errors(pred.poses, truth)
+        t, r = window_pose_errors(pred.poses, truth)
         s_trans = float(umeyama(pred.poses[:, :3, 3].double(), truth[:, :3, 3]).s)
         gt_depth, depth = seq.depth[idx].double(), pred.depth.double()
         valid = gt_depth > 0
@@ -111,7 +98,7 @@ def optimise_poses(batch: dict, start: torch.Tensor, truth: torch.Tensor, iters:
         optimiser.zero_grad()
         loss({**batch, "poses": poses()[None]}).total.backward()
         optimiser.step()
-    return window_errors(start, truth), window_errors(poses().detach(), truth)
+    return window_pose_errors(start, truth), window_pose_errors(poses().detach(), truth)
 
 
 def perturbed(truth: torch.Tensor, degrees: float, seed: int) -> torch.Tensor:
@@ -166,7 +153,7 @@ def main(argv: list[str] | None = None) -> int:
         f"target ({turn:.1f} deg of turn), {iters} Adam steps"
     )
     print(f"   {'start':<30}{'rot deg before':>16}{'after':>8}{'centre m before':>17}{'after':>9}")
-    cv = constant_velocity_window(WINDOW).float()
+    cv = torch.from_numpy(constant_velocity(WINDOW)).float()
     cv[:, 2, 3] *= float(truth[-1, :3, 3].norm()) / (WINDOW - 1)
     starts = [(f"truth + {d:g} deg", perturbed(truth, d, seed=0)) for d in (1.0, 2.0, 4.0, 8.0)]
     for label, start in [*starts, ("constant velocity", cv)]:

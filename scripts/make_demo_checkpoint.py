@@ -59,6 +59,7 @@ import torch
 from gpa_adapt.backbone import VGGTConfig, build_vggt, extri_intri_to_pose_encoding
 from gpa_adapt.backbone.loading import save_backbone
 from gpa_adapt.backbone.pose_encoding import pose_encoding_to_extri_intri
+from gpa_adapt.baselines import constant_velocity
 from gpa_adapt.geometry import (
     backproject,
     pixel_grid,
@@ -68,7 +69,7 @@ from gpa_adapt.geometry import (
     so3_exp,
     w2c_to_window_poses,
 )
-from gpa_adapt.geometry.sim3 import umeyama
+from gpa_adapt.metrics import window_pose_errors
 from gpa_adapt.synth import render_sequence, rotated_views
 
 DEFAULT_OUT = Path(__file__).resolve().parents[1] / "src" / "gpa_adapt" / "assets" / "demo-clear.safetensors"
@@ -427,22 +428,6 @@ def spearman(a: torch.Tensor, b: torch.Tensor) -> float:
     return float((ra * rb).sum()) / denominator if denominator > 0 else 0.0
 
 
-def window_errors(poses: torch.Tensor, truth: torch.Tensor) -> tuple[float, float]:
-    """``(S, 4, 4)`` vs truth (frame 0 = I) -> (Sim(3) camera-centre RMSE, mean rotation error deg)."""
-    est, gt = poses[:, :3, 3].double(), truth[:, :3, 3].double()
-    aligned = umeyama(est, gt).apply_points(est) if float(est.std(0).norm()) > 1e-9 else est.mean(0)
-    centre = float(((aligned - gt) ** 2).sum(-1).mean().sqrt())
-    rel = poses[1:, :3, :3].double().transpose(-1, -2) @ truth[1:, :3, :3].double()
-    return centre, float(torch.rad2deg(rotation_angle(rel)).mean())
-
-
-def constant_velocity_window(length: int) -> torch.Tensor:
-    """Identity rotations and equal steps along z: ``(length, 4, 4)``."""
-    poses = torch.eye(4, dtype=torch.float64).repeat(length, 1, 1)
-    poses[:, 2, 3] = torch.arange(length, dtype=torch.float64)
-    return poses
-
-
 class LearningCurve:
     """Held-out windows (:data:`CURVE_SEEDS`, every 3rd start) and the in-window geometry metrics."""
 
@@ -492,10 +477,12 @@ class LearningCurve:
                 truth = w["truth"]
                 rows["t_l1"].append(float((encoding[1:, :3] - w["pose_enc"][1:, :3]).abs().mean()))
                 rows["rho"].append(spearman(poses[1:, :3, 3].norm(dim=-1), truth[1:, :3, 3].norm(dim=-1)))
-                centre, rot = window_errors(poses, truth)
+                centre, rot = window_pose_errors(poses, truth)
                 rows["centre"].append(centre)
                 rows["rot"].append(rot)
-                rows["cv"].append(window_errors(constant_velocity_window(len(truth)), truth)[0])
+                rows["cv"].append(
+                    window_pose_errors(torch.from_numpy(constant_velocity(len(truth))), truth)[0]
+                )
                 rows["rot0"].append(float(torch.rad2deg(rotation_angle(truth[1:, :3, :3])).mean()))
         model.train(was_training)
         mean = {k: statistics.mean(v) for k, v in rows.items()}

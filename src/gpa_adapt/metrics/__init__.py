@@ -3,7 +3,7 @@
 Layers as in torchmetrics: ``errors`` (raw per-frame errors) -> ``functional`` (aligned pair ->
 metrics) -> ``trajectory`` (``Metric`` classes, DDP-safe states); ``evaluate`` reads files and prints.
 Depth: ``depth`` (functional, the Monodepth2 protocol) -> ``depth_metric`` (:class:`DepthErrors`);
-``depth_files`` scores folders of predicted depth maps.
+``depth_files`` scores folders of predicted depth maps. ``window`` scores the poses inside one window.
 """
 
 from gpa_adapt.metrics.align import ALIGN_MODES, Similarity, align_trajectory, umeyama
@@ -30,6 +30,7 @@ from gpa_adapt.metrics.errors import (
 from gpa_adapt.metrics.evaluate import associate, associate_timestamps, evaluate_files, format_results_table
 from gpa_adapt.metrics.functional import evaluate_trajectories, prepare_pair
 from gpa_adapt.metrics.trajectory import AbsoluteTrajectoryError, KittiOdometryError, RelativePoseError
+from gpa_adapt.metrics.window import window_pose_errors
 
 __all__ = [
     "ALIGN_MODES",
@@ -63,4 +64,5 @@ __all__ = [
     "relative_pose_errors",
     "rpe_pairs",
     "umeyama",
+    "window_pose_errors",
 ]
