@@ -20,6 +20,7 @@ def test_plan_of_the_demo_checkpoint_equals_plan_memory_of_its_config(capsys):
     trained = trainable_parameters(names, recipe.freeze.train, recipe.freeze.freeze)
     fresh = [n for n in names if n.startswith(("camera_head.", "depth_head."))]  # backbone.init: heads
     groups = [g["names"] for g in group_parameter_names(names, trained, recipe.optim, fresh)]
+    loss = GPALoss.from_config(recipe.loss or None)
     assert recipe.trainer.accelerator == "cpu" and printed.startswith("training step on cpu, 32-true")
     expected = plan_memory(
         config,
@@ -32,8 +33,10 @@ def test_plan_of_the_demo_checkpoint_equals_plan_memory_of_its_config(capsys):
         checkpointing=recipe.optim.activation_checkpointing,
         device="cpu",
         optimizer_groups=groups,
-        loss=LossShape.of(GPALoss.from_config(recipe.loss or None).pairs(recipe.data.window)),
+        loss=LossShape.of(loss.pairs(recipe.data.window)),
+        reverse_pass="poses_reverse" in loss.requires,  # the paper's cycle term
     )
+    assert expected.breakdown["time-reversed pass"] > 0 and expected.held_in_backward > 0
     assert expected.breakdown["loss"] > 0
     assert printed.strip() == expected.format().strip()
 

@@ -228,3 +228,22 @@ def test_loss_term_matches_the_measured_loss():
     recipe = load_recipe("kitti", ["loss.sampling.num_anchors=2"])
     assert recipe_loss_shape(recipe, 6) == shape
     assert recipe_loss_shape(recipe, 1 + 1) == LossShape(2, 2)  # anchors capped at the window
+
+
+def test_time_reversed_pass_by_hand():
+    """The cycle term's second forward: whole until its depth is dropped, then without the depth
+    head next to the loss; its backward fills the gradients while the first pass still waits."""
+    from gpa_adapt.plan import LossShape
+
+    config = VGGTConfig.preset("vggt-1b").with_heads(["camera", "depth"])
+    kw = {"window": 4, "image_hw": (154, 518), "precision": "32-true", "checkpointing": True}
+    kw.update(loss=LossShape(pairs=18, group_cells=12), device="cpu")  # a CPU's small optimizer step
+    once = plan_memory(config, GLOBAL, **kw)
+    twice = plan_memory(config, GLOBAL, reverse_pass=True, **kw)
+    first = sum(v for k, v in once.breakdown.items() if k not in ("checkpoint recompute", "loss"))
+    loss = once.breakdown["loss"]
+    extra = max(first, first - once.breakdown["depth_head"] + loss) - loss
+    assert twice.breakdown["time-reversed pass"] == extra and twice.activations == once.activations + extra
+    assert once.held_in_backward == 0 and twice.held_in_backward == first
+    assert twice.working_set == max(twice.activations, twice.gradients + first) > once.working_set
+    assert "held in backward" in twice.format() and "held in backward" not in once.format()

@@ -20,9 +20,11 @@ Model of a step (what autograd keeps; verified against measured peaks in ``tests
   (dominant at 518x518); the aggregator's outputs ``(B, S, P, 2*dim)`` of the layers the heads read
   (``VGGTConfig.head_layers``) are alive at the end of the forward, and so is what the GPA loss keeps
   (full-resolution maps per frame, per pair and per grouping cell; :func:`loss_activation_bytes`).
-  In ``bf16-mixed`` the CUDA
-  autocast dtypes are assumed (linears and SDPA in bf16, LayerNorms and the residual stream in
-  fp32, heads in fp32) plus bf16 copies of the weights that take part in backward.
+  The paper's ``cycle`` term runs the network a second time on the time-reversed window: that pass
+  is whole until its depth output is dropped, then keeps all but its dense heads next to the loss
+  (``time-reversed pass``). In ``bf16-mixed`` the CUDA autocast dtypes are assumed (linears and
+  SDPA in bf16, LayerNorms and the residual stream in fp32, heads in fp32) plus bf16 copies of the
+  weights that take part in backward.
 
 The optimizer step adds a transient while gradients and both moments are alive: AdamW's
 ``sqrt(exp_avg_sq)``. Without a GPU (single-tensor AdamW, torch's default on a CPU) that is two
@@ -33,8 +35,13 @@ alive through the next forward.
 
 ``total`` is the sum of the parts (an upper bound: in a real step the activations are freed while
 the gradients fill up); ``peak`` is ``parameters + optimizer_state + max(activations, gradients +
-optimizer_step)``, the steady-state high-water mark (measured CPU peaks of the step itself match
-``working_set`` within about 10 %; VGGT-1B: ``benchmarks/real_size.py``).
+optimizer_step, gradients + held_in_backward)``, the steady-state high-water mark. With the
+time-reversed pass, autograd runs that (later) graph's backward first: it fills every gradient
+while the first pass's activations are all still alive (``held_in_backward``). Measured on
+VGGT-1B (``benchmarks/real_size.py``, kitti recipe, fp32 on a CPU, window 2 at 154x518): the
+activations at the end of the forward within 1 % and the step's peak (at the end of its backward)
+within 1 %; the small networks of ``tests/test_plan.py`` within 35 % (their narrow DPT heads are
+overestimated).
 """
 
 from __future__ import annotations
@@ -111,6 +118,7 @@ class MemoryPlan:
     device: str = "cuda"
     precision: str = "bf16-mixed"
     notes: tuple[str, ...] = ()
+    held_in_backward: int = 0
 
     @property
     def total(self) -> int:
@@ -122,11 +130,17 @@ class MemoryPlan:
     @property
     def working_set(self) -> int:
         """What a step adds on top of parameters and optimizer state:
-        ``max(activations, gradients + optimizer_step)``.
+        ``max(activations, gradients + optimizer_step, gradients + held_in_backward)``.
 
-        Backward frees saved activations while it fills the gradients, so the two barely add up.
+        Backward frees saved activations while it fills the gradients, so the two barely add up,
+        except for ``held_in_backward``: with a time-reversed pass, whose backward runs first and
+        fills the gradients while the first pass's activations wait.
         """
-        return max(self.activations, self.gradients + self.optimizer_step)
+        return max(
+            self.activations,
+            self.gradients + self.optimizer_step,
+            self.gradients + self.held_in_backward,
+        )
 
     @property
     def peak(self) -> int:
@@ -141,6 +155,7 @@ class MemoryPlan:
             ("optimizer state", self.optimizer_state),
             ("optimizer step", self.optimizer_step),
             ("activations", self.activations),
+            *([("held in backward", self.held_in_backward)] if self.held_in_backward else []),
             ("total (sum)", self.total),
             ("working set", self.working_set),
             ("peak (estimate)", self.peak),
@@ -249,6 +264,7 @@ def plan_memory(
     optimizer_groups: list[list[str]] | None = None,
     notes: tuple[str, ...] = (),
     loss: LossShape | None = None,
+    reverse_pass: bool = False,
 ) -> MemoryPlan:
     """Predict the memory of one training step on ``batch_size`` windows of ``window`` frames.
 
@@ -259,7 +275,9 @@ def plan_memory(
     ``device`` (``cuda`` or ``cpu``) picks the optimizer's implementation (:func:`optimizer_step_bytes`);
     ``optimizer_groups`` are the parameter names of each optimizer group (default: one group).
     ``loss`` adds what the GPA objective keeps for backward (:func:`loss_activation_bytes`; None:
-    the network alone, as ``tests/test_plan.py`` measures it).
+    the network alone, as ``tests/test_plan.py`` measures it). ``reverse_pass``: the loss also runs
+    the network on the time-reversed window (``GPALoss.requires`` has ``poses_reverse``: the
+    ``cycle`` term of the paper's objective).
     """
     if precision not in PRECISIONS:
         raise ConfigError(f"plan precision {precision!r} unknown; expected one of {PRECISIONS}")
@@ -339,8 +357,18 @@ def plan_memory(
         head = getattr(config, name)
         if head is not None and (backbone_grad or name in trainable_units):
             breakdown[name] = dpt_activation_bytes(head, frames, grid, image_hw, name in trainable_units)
+    first_pass = sum(v for k, v in breakdown.items() if k != "checkpoint recompute")
     if loss is not None:
         breakdown["loss"] = loss_activation_bytes(window, loss.pairs, loss.group_cells, image_hw, batch_size)
+    held_in_backward = 0
+    if reverse_pass:
+        # the time-reversed forward, whole until its depth is dropped, then without the dense heads
+        # next to the loss; its backward runs first and fills every gradient while the first pass's
+        # activations are still alive
+        dense = sum(breakdown.get(h, 0) for h in ("depth_head", "point_head"))
+        loss_bytes = breakdown.get("loss", 0)
+        breakdown["time-reversed pass"] = max(first_pass, first_pass - dense + loss_bytes) - loss_bytes
+        held_in_backward = first_pass
     activations = sum(breakdown.values())
     if mixed:
         activations += 2 * grad_flow_params  # bf16 weight casts saved for backward
@@ -360,4 +388,5 @@ def plan_memory(
         device=device,
         precision=precision,
         notes=tuple(notes),
+        held_in_backward=int(held_in_backward),
     )

@@ -26,6 +26,7 @@ __all__ = [
     "recipe_device",
     "recipe_loss_shape",
     "recipe_network_config",
+    "recipe_reverse_pass",
 ]
 
 
@@ -110,7 +111,20 @@ def plan_recipe(
         optimizer_groups=groups,
         notes=notes,
         loss=recipe_loss_shape(recipe, window),
+        reverse_pass=recipe_reverse_pass(recipe),
     )
+
+
+def recipe_reverse_pass(recipe: Recipe) -> bool:
+    """Whether the recipe's loss runs the network a second time, on the time-reversed window."""
+    return _reverse_pass(json.dumps(recipe.loss if recipe.loss else None, sort_keys=True, default=str))
+
+
+@functools.lru_cache(maxsize=64)
+def _reverse_pass(loss_json: str) -> bool:
+    from gpa_adapt.losses import GPALoss
+
+    return "poses_reverse" in GPALoss.from_config(json.loads(loss_json)).requires
 
 
 def recipe_loss_shape(recipe: Recipe, window: int) -> LossShape:
