@@ -14,9 +14,9 @@ is counted), through the library calls the command line makes:
    layout; its peak memory and size;
 5. ``predict``: ``gpa-adapt predict`` on 12 frames with window 4: the peak against
    ``gpa-adapt plan --inference`` for that shape, and the aggregator layers the lean path kept;
-6. ``budget``: the longest window that ``plan --memory`` says fits ``--budget``, trained for one step
-   (the step that creates the optimizer moments), to confirm it fits; 7. ``bf16``: one bf16-mixed
-   step for the record.
+6. ``budget``: the longest window that ``plan --memory`` says fits ``--budget``, trained for two
+   steps (the second is the steady state: optimizer moments alive throughout), to confirm it fits;
+7. ``bf16``: one bf16-mixed step for the record.
 
 A phase whose anonymous RSS passes ``--rss-limit`` stops itself (the machine may be shared). A
 ``results.json`` already in ``--out`` for the same settings is continued: finished phases are kept
@@ -301,9 +301,8 @@ def phase_bf16(state: dict) -> dict:
 
 
 def phase_budget(state: dict) -> dict:
-    # one step: the optimizer moments are created in it, so its peak is the run's (and a step at the
-    # longest window takes several minutes on one thread)
-    return _fit(state, "budget", state["budget_window"], 1, "32-true")
+    # two steps: the first has no optimizer state through its forward and backward yet
+    return _fit(state, "budget", state["budget_window"], 2, "32-true")
 
 
 PHASES = {
@@ -391,7 +390,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--size", default="154x518", help="HEIGHTxWIDTH of training and prediction")
     parser.add_argument(
         "--budget",
-        default="14GiB",
+        default="15GiB",
         help="plan --memory budget whose longest window is trained for a step ('' skips)",
     )
     parser.add_argument("--skip", default="", help="comma-separated phases to leave out (e.g. bf16,budget)")
@@ -603,10 +602,12 @@ def _checks(state: dict, phases: dict, plan: dict) -> list[str]:
             f"(plan keeps {plan['predict']['kept']})"
         )
     if "budget" in plan:
-        lines.append(
-            f"plan --memory {_gib(state['budget'])} GiB --device cpu at this size: window "
-            f"{plan['budget']['window']} fits (planned {_gib(plan['budget'].get('peak'))} GiB)"
-        )
+        window = plan["budget"]["window"]
+        planned = _gib(plan["budget"].get("peak"))
+        fits = f"window {window} fits (planned {planned} GiB)" if window else "no window fits"
+        run = phases.get("budget", {}).get("steps", [])
+        measured = f"; measured {_gib(max(s['tensor_peak'] for s in run))} GiB" if run else "; not run"
+        lines.append(f"plan --memory {_gib(state['budget'])} GiB --device cpu at this size: {fits}{measured}")
     return lines
 
 
