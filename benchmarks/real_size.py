@@ -164,6 +164,10 @@ def _fit(state: dict, name: str, window: int, steps: int, precision: str, *, sto
         except Interrupted as err:
             result["interrupted_at"] = err.step
     result.update(process=span.record, steps=meter.steps, run_dir=str(run_dir))
+    numbered = sorted((run_dir / "checkpoints").glob("step*.ckpt"))
+    result["numbered_ckpt_bytes"] = sum(path.stat().st_size for path in numbered)
+    for path in numbered:  # fit keeps stepNNNNNN.ckpt beside last.ckpt: 11.5 GB each at real size
+        path.unlink()
     last = run_dir / "checkpoints" / "last.ckpt"
     if last.is_file():
         result["ckpt_bytes"] = last.stat().st_size
@@ -597,9 +601,10 @@ def _checks(state: dict, phases: dict, plan: dict) -> list[str]:
             f"{lay['loaded_tensors']}"
         )
     if "predict" in phases:
+        kept = phases["predict"]["kept_layers_per_window"]
         lines.append(
-            f"predict: aggregator layers kept per window {phases['predict']['kept_layers_per_window']} "
-            f"(plan keeps {plan['predict']['kept']})"
+            f"predict: aggregator layer outputs kept in each of the {len(kept)} windows: {kept} (the plan "
+            f"keeps layers {', '.join(map(str, plan['predict']['kept']))})"
         )
     if "budget" in plan:
         window = plan["budget"]["window"]
