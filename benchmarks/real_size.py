@@ -166,7 +166,7 @@ def _fit(state: dict, name: str, window: int, steps: int, precision: str, *, sto
     result.update(process=span.record, steps=meter.steps, run_dir=str(run_dir))
     numbered = sorted((run_dir / "checkpoints").glob("step*.ckpt"))
     result["numbered_ckpt_bytes"] = sum(path.stat().st_size for path in numbered)
-    for path in numbered:  # fit keeps stepNNNNNN.ckpt beside last.ckpt: 11.5 GB each at real size
+    for path in numbered:  # older runs kept stepNNNNNN.ckpt beside last.ckpt (11.5 GB each here)
         path.unlink()
     last = run_dir / "checkpoints" / "last.ckpt"
     if last.is_file():

@@ -427,7 +427,7 @@ def test_two_concurrent_fits_into_one_folder(tmp_path):
     assert first.returncode == 0, first_err[-3000:]
     assert second.returncode == 2
     one_line(second.stderr, f"run folder {out} is in use", f"PID {first.pid}")
-    assert sorted(p.name for p in (out / "checkpoints").iterdir()) == ["last.ckpt", "step000012.ckpt"]
+    assert sorted(p.name for p in (out / "checkpoints").iterdir()) == ["last.ckpt"]
     summary = json.loads((out / "summary.json").read_text())
     assert summary["global_step"] == 12
 

@@ -126,7 +126,7 @@ def build_trainer(
         filename="step{step:06d}",
         auto_insert_metric_name=False,
         save_last=True,
-        save_top_k=1,
+        save_top_k=0,  # last.ckpt only: a numbered copy of the same state doubled every write
         every_n_train_steps=section.checkpoint_every_n_steps or None,
         enable_version_counter=False,  # last.ckpt is always the latest, never last-v1.ckpt beside it
     )
