@@ -126,7 +126,9 @@ def build_trainer(
         filename="step{step:06d}",
         auto_insert_metric_name=False,
         save_last=True,
-        save_top_k=0,  # last.ckpt only: a numbered copy of the same state doubled every write
+        # last.ckpt only, unless numbered checkpoints are asked for: a copy of the same state doubles
+        # every write (11.5 GB each for VGGT-1B)
+        save_top_k=1 if section.checkpoint_every_n_steps else 0,
         every_n_train_steps=section.checkpoint_every_n_steps or None,
         enable_version_counter=False,  # last.ckpt is always the latest, never last-v1.ckpt beside it
     )
