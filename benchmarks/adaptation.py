@@ -12,6 +12,8 @@ the same suite, ranked by their mean ATE next to the paper's ranking (its KITTI 
     python benchmarks/adaptation.py                  # the whole benchmark (about an hour on 2 cores)
     python benchmarks/adaptation.py --quick          # 2 targets, 1 seed, no Table II / IV (minutes)
     python benchmarks/adaptation.py --only suite     # skip Table II / IV
+    python benchmarks/adaptation.py --only suite --seeds 2 --first-seed 1 --json b.json  # later seeds
+    python benchmarks/adaptation.py --report a.json b.json   # merged tables
 
 Runs go to worker processes (``--workers``, default 2) with one torch thread each, so a result
 depends only on its seed; ``--threads 2 --workers 1`` measures the 2-thread numbers. The JSON of all
@@ -137,6 +139,13 @@ def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--recipe", default="bench", help="recipe adapted on every target (default bench)")
     parser.add_argument("--seeds", type=int, default=3, help="training seeds per target (default 3)")
+    parser.add_argument(
+        "--first-seed",
+        type=int,
+        default=0,
+        help="first training seed (default 0; the baselines and the unadapted network are scored "
+        "with seed 0 only, so later seeds can run in another sitting and merge with --report)",
+    )
     parser.add_argument("--frames", type=int, default=60, help="frames per synthetic target (default 60)")
     parser.add_argument("--size", default="56x168", help="HxW of the synthetic targets (default 56x168)")
     parser.add_argument("--workers", type=int, default=2, help="parallel runs (default 2)")
@@ -152,10 +161,12 @@ def main(argv: list[str] | None = None) -> int:
     )
     parser.add_argument("overrides", nargs="*", help="recipe overrides applied to every run (key=value)")
     parser.add_argument("--json", type=Path, default=ROOT / "benchmarks" / "results" / "adaptation.json")
-    parser.add_argument("--report", type=Path, metavar="JSON", help="print the tables of a saved run")
+    parser.add_argument(
+        "--report", type=Path, nargs="+", metavar="JSON", help="print the tables of saved runs (merged)"
+    )
     args = parser.parse_args(argv)
     if args.report:
-        saved = json.loads(args.report.read_text())["runs"]
+        saved = [run for path in args.report for run in json.loads(path.read_text())["runs"]]
         for run in saved:  # runs saved before the job flag was renamed carried it as "before"
             if isinstance(run.get("before"), bool):
                 run["score_before"] = run.pop("before")
@@ -169,7 +180,7 @@ def main(argv: list[str] | None = None) -> int:
     jobs: list[dict[str, Any]] = []
     if args.only in (None, "suite"):
         for label, spec in suite.items():
-            for seed in range(seeds):
+            for seed in range(args.first_seed, args.first_seed + seeds):
                 first = seed == 0
                 jobs.append(
                     {
@@ -246,6 +257,8 @@ def report(results: list[dict[str, Any]], suite: dict[str, str]) -> None:
         columns = ("constant_velocity", "opencv_vo", "before", "before_gpa", "after")
         print(f"{'target':<22}" + "".join(f"{c:>18}" for c in columns) + f"{'after < all?':>14}")
         wins = 0
+        counts = {"before": 0, "before_gpa": 0, "both": 0, "constant_velocity": 0, "opencv_vo": 0}
+        means: dict[str, list[float]] = {c: [] for c in columns}
         for label in suite:
             runs = [r for r in suite_runs if r["target"] == label]
             if not runs:
@@ -254,14 +267,24 @@ def report(results: list[dict[str, Any]], suite: dict[str, str]) -> None:
             mean = {c: statistics.mean(v) if v else math.nan for c, v in cells.items()}
             beats = all(mean["after"] < mean[c] for c in ("constant_velocity", "before", "before_gpa"))
             wins += beats
+            for c in ("before", "before_gpa", "constant_velocity", "opencv_vo"):
+                counts[c] += mean["after"] < mean[c]
+            counts["both"] += mean["after"] < min(mean["before"], mean["before_gpa"])
+            for c in columns:
+                means[c].append(mean[c])
             print(
                 f"{label:<22}"
                 + "".join(f"{_fmt(cells[c]):>18}" for c in columns)
                 + f"{'yes' if beats else 'NO':>14}"
             )
+        print(f"{'mean':<22}" + "".join(f"{statistics.mean(means[c]):>18.3f}" for c in columns))
+        n = len(means["after"])
         print(
-            f"adapted beats constant velocity and both unadapted readings on {wins} of {len(suite)} targets"
+            f"adapted (mean over seeds) < before on {counts['before']} of {n} targets, "
+            f"< before_gpa on {counts['before_gpa']}, < both on {counts['both']}, "
+            f"< constant velocity on {counts['constant_velocity']}, < OpenCV VO on {counts['opencv_vo']}"
         )
+        print(f"adapted beats constant velocity and both unadapted readings on {wins} of {n} targets")
     for kind, title in (("table2", "Table II (backbone.init)"), ("table4", "Table IV ablations")):
         runs = [r for r in results if r["kind"] == kind]
         if not runs:

@@ -64,3 +64,45 @@ def test_table4_only_schedules_no_table2_runs(benchmark, monkeypatch, capsys, tm
     assert kinds == {"table4"}
     assert len(scheduled) == len(benchmark.PAPER_TABLE_IV) * len(benchmark.PRESETS) * len(benchmark.ROUTES)
     assert "rank correlation with the paper" in capsys.readouterr().out
+
+
+def test_later_seeds_run_apart_and_merge_into_one_report(benchmark, monkeypatch, capsys, tmp_path):
+    """Seeds 1-2 in a second sitting add to seed 0's runs; the report counts wins per baseline."""
+    scheduled = []
+
+    class Pool:
+        def __init__(self, *args, **kwargs):
+            pass
+
+        def __enter__(self):
+            return self
+
+        def __exit__(self, *exc):
+            return False
+
+        def map(self, fn, jobs):
+            scheduled.extend(jobs)
+            out = []
+            for job in jobs:
+                clear = job["target"].startswith("clear/")
+                run = {**job, "after": (1.0 if clear else 3.0) + 0.1 * job["seed"], "seconds": 0.0}
+                if job["score_before"]:
+                    run |= {"before": 2.0, "before_gpa": 2.0, "constant_velocity": 1.5, "opencv_vo": 0.5}
+                out.append(run)
+            return out
+
+    monkeypatch.setattr(benchmark, "ProcessPoolExecutor", Pool)
+    monkeypatch.setattr(benchmark, "KITTI_CLIP", Path("/nonexistent"))
+    first, later = tmp_path / "s0.json", tmp_path / "s12.json"
+    assert benchmark.main(["--only", "suite", "--seeds", "1", "--json", str(first)]) == 0
+    assert benchmark.main(["--only", "suite", "--seeds", "2", "--first-seed", "1", "--json", str(later)]) == 0
+    seeds_scored_before = {job["seed"] for job in scheduled if job["score_before"]}
+    assert seeds_scored_before == {0}
+    assert sorted({job["seed"] for job in scheduled}) == [0, 1, 2]
+    capsys.readouterr()
+    assert benchmark.main(["--report", str(first), str(later)]) == 0
+    out = capsys.readouterr().out
+    assert "1.100 ± 0.100" in out  # clear targets: seeds 0, 1, 2 merged
+    targets = len(benchmark.PRESETS) * len(benchmark.ROUTES)
+    assert f"< before on 2 of {targets} targets" in out
+    assert "< constant velocity on 2" in out and "< OpenCV VO on 0" in out
