@@ -28,7 +28,8 @@ ratios to constant velocity (Sim(3)-fitted per window) and to no rotation.
 
 Training is resumable: ``--state DIR`` saves the network, the optimiser and the random streams every
 ``--save-minutes`` and at the end of a sitting (``--minutes``); ``--resume`` continues exactly where
-it stopped (same settings, read from the state). ``--steps`` fixes the schedule (warm-up, cosine).
+it stopped (same settings, read from the state). ``--steps`` fixes the schedule (warm-up, cosine);
+given with ``--resume`` it re-targets the saved one (the cosine continues towards the new end).
 When the last step is done the script scores the network (VGGT reading) and constant velocity on
 held-out turning streets and writes ``--out``.
 
@@ -552,13 +553,24 @@ def train(
     curve_frames: int = 60,
     sitting_steps: int | None = None,
     render_workers: int = 1,
+    schedule_steps: int | None = None,
 ) -> tuple[torch.nn.Module, bool]:
     """Pre-train (or continue) for this sitting (``minutes`` of wall clock or ``sitting_steps``
-    steps, whichever ends first); returns ``(model in eval mode, schedule finished)``."""
+    steps, whichever ends first); returns ``(model in eval mode, schedule finished)``.
+
+    ``schedule_steps`` on a resumed run re-targets its schedule (the cosine continues from the
+    current step towards the new end), e.g. to finish a long CPU run sooner."""
     state = TrainState(state_dir)
     saved = state.load() if resume else None
     if saved is not None:
         settings = Settings(**saved["settings"])
+        if schedule_steps is not None:
+            if schedule_steps <= int(saved["step"]):
+                raise ValueError(
+                    f"--steps {schedule_steps}: the run in {state.path} is already at step "
+                    f"{saved['step']}; a resumed schedule must end later than that"
+                )
+            settings = dataclasses.replace(settings, steps=schedule_steps)
     device = torch.device(settings.device)
     torch.manual_seed(settings.seed)
     generator = torch.Generator().manual_seed(settings.seed)
@@ -683,7 +695,11 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
     defaults = Settings()
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     add = parser.add_argument
-    add("--steps", type=int, default=defaults.steps, help=f"schedule length (default {defaults.steps})")
+    add(
+        "--steps",
+        type=int,
+        help=f"schedule length (default {defaults.steps}; with --resume it re-targets the saved schedule)",
+    )
     add("--minutes", type=float, help="stop this sitting after this many minutes (state is saved)")
     add("--state", type=Path, help="folder for the resumable state and the learning curve")
     add("--resume", action="store_true", help="continue the run saved in --state")
@@ -722,6 +738,7 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
     add("--out", type=Path, default=DEFAULT_OUT, help=f"output file (default {DEFAULT_OUT})")
     add("--profile", choices=sorted(PROFILES), help="named settings, e.g. gpu (flags given still win)")
     args = parser.parse_args(argv)
+    steps_given = args.steps
     if args.profile:
         words = sys.argv[1:] if argv is None else argv
         given = {
@@ -735,6 +752,9 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
                 setattr(args, key, value)
     if args.resume and args.state is None:
         parser.error("--resume needs --state DIR")
+    args.schedule_steps = steps_given if args.resume else None
+    if args.steps is None:
+        args.steps = defaults.steps
     return args
 
 
@@ -752,6 +772,7 @@ def main(argv: list[str] | None = None) -> Path | None:
         args.eval_every,
         save_minutes=args.save_minutes,
         render_workers=args.render_workers,
+        schedule_steps=args.schedule_steps,
     )
     if not finished:
         print(f"schedule unfinished: continue with --state {args.state} --resume", flush=True)

@@ -169,3 +169,19 @@ def test_gpu_pretrain_script_smoke_path(tmp_path):
     assert done.returncode == 0
     assert (tmp_path / "pretrain" / "stand-in.safetensors").is_file()
     assert "constant velocity" in (tmp_path / "pretrain" / "suite.log").read_text()
+
+
+def test_resume_with_steps_retargets_the_schedule(script, tmp_path, monkeypatch):
+    """--resume --steps N: the saved run ends at N (not at its old length); N <= step is refused."""
+    monkeypatch.setattr(script, "CURVE_SEEDS", (9101,))
+    tiny = {"steps": 10, "sequences": 1, "frames": 10, "batch": 1}
+    settings = script.Settings(**tiny, max_window=3)
+    script.train(settings, tmp_path, sitting_steps=2, eval_every=100, curve_frames=10)
+    with pytest.raises(ValueError, match="already at step 2"):
+        script.train(settings, tmp_path, resume=True, schedule_steps=2, eval_every=100, curve_frames=10)
+    _, done = script.train(settings, tmp_path, resume=True, schedule_steps=3, eval_every=100, curve_frames=10)
+    saved = torch.load(tmp_path / "state.pt", weights_only=True)
+    assert done and saved["step"] == 3 and saved["settings"]["steps"] == 3
+    args = script.parse_args(["--state", str(tmp_path), "--resume"])
+    assert args.schedule_steps is None and args.steps == script.Settings().steps
+    assert script.parse_args(["--state", str(tmp_path), "--resume", "--steps", "7"]).schedule_steps == 7
