@@ -1,11 +1,11 @@
 """Loop closure end to end with the packaged tiny VGGT on rendered drives (slow: about a minute).
 
-The packaged model's odometry is poor on the rendered closed circuit (~50 m, 220 frames; chained ATE
-5.19 m), so closing the loop asks for a correction of most of the distance travelled. The default
-drift prior (``max_drift=0.5``, right for an odometry that works) refuses that as implausible; with
-the prior relaxed to 1 the three true revisits are accepted and the graph closes the gap at each
-loop, but folding a wrong odometry shut does not make it right: the ATE rises (5.19 -> 5.77 m; with
-the previous packaged model it fell, 6.05 -> 5.59 m). The KITTI 09 oracle in
+The packaged model's odometry is still off on the rendered closed circuit (~50 m, 220 frames; chained
+ATE 3.62 m, constant velocity 6.09 m, OpenCV VO 3.42 m), so closing the loop asks for a correction of
+a large part of the distance travelled. The four true revisits are accepted with the default drift
+prior and with the prior relaxed to 1, and the graph closes the gap at each loop (ATE 3.62 -> 2.28 m;
+with the previous packaged model, whose odometry had no in-window translation, it rose 5.19 -> 5.77 m).
+The KITTI 09 oracle in
 test_inference_pose_graph.py is where closing loops is shown to restore the shape. What this proves
 on a real network: descriptors from its own tokens find the revisits, verification on loop windows
 keeps only true ones, the graph closes them, and the outputs are written. On a long straight drive
