@@ -16,6 +16,26 @@ def benchmark():
     return load_script("benchmarks/adaptation.py")
 
 
+def fake_pool(scheduled: list[dict], score):
+    """A stand-in for ProcessPoolExecutor: records the jobs and answers each with ``score(job)``."""
+
+    class Pool:
+        def __init__(self, *args, **kwargs):
+            pass
+
+        def __enter__(self):
+            return self
+
+        def __exit__(self, *exc):
+            return False
+
+        def map(self, fn, jobs):
+            scheduled.extend(jobs)
+            return [{**job, "seconds": 0.0, **score(job)} for job in jobs]
+
+    return Pool
+
+
 def fingerprint(loss: GPALoss) -> str:
     """The objective a GPALoss computes: terms with weights and plain options, sampling, aggregation."""
 
@@ -40,23 +60,8 @@ def test_every_paper_ablation_changes_the_bench_loss(benchmark):
 
 
 def test_table4_only_schedules_no_table2_runs(benchmark, monkeypatch, capsys, tmp_path):
-    scheduled = []
-
-    class Pool:
-        def __init__(self, *args, **kwargs):
-            pass
-
-        def __enter__(self):
-            return self
-
-        def __exit__(self, *exc):
-            return False
-
-        def map(self, fn, jobs):
-            scheduled.extend(jobs)
-            return [{**job, "after": 1.0, "seconds": 0.0} for job in jobs]
-
-    monkeypatch.setattr(benchmark, "ProcessPoolExecutor", Pool)
+    scheduled: list[dict] = []
+    monkeypatch.setattr(benchmark, "ProcessPoolExecutor", fake_pool(scheduled, lambda job: {"after": 1.0}))
     monkeypatch.setattr(benchmark, "KITTI_CLIP", Path("/nonexistent"))
     out = tmp_path / "t4.json"
     assert benchmark.main(["--only", "table4", "--json", str(out)]) == 0
@@ -68,30 +73,16 @@ def test_table4_only_schedules_no_table2_runs(benchmark, monkeypatch, capsys, tm
 
 def test_later_seeds_run_apart_and_merge_into_one_report(benchmark, monkeypatch, capsys, tmp_path):
     """Seeds 1-2 in a second sitting add to seed 0's runs; the report counts wins per baseline."""
-    scheduled = []
+    scheduled: list[dict] = []
 
-    class Pool:
-        def __init__(self, *args, **kwargs):
-            pass
+    def score(job: dict) -> dict:
+        clear = job["target"].startswith("clear/")
+        run = {"after": (1.0 if clear else 3.0) + 0.1 * job["seed"]}
+        if job["score_before"]:
+            run |= {"before": 2.0, "before_gpa": 2.0, "constant_velocity": 1.5, "opencv_vo": 0.5}
+        return run
 
-        def __enter__(self):
-            return self
-
-        def __exit__(self, *exc):
-            return False
-
-        def map(self, fn, jobs):
-            scheduled.extend(jobs)
-            out = []
-            for job in jobs:
-                clear = job["target"].startswith("clear/")
-                run = {**job, "after": (1.0 if clear else 3.0) + 0.1 * job["seed"], "seconds": 0.0}
-                if job["score_before"]:
-                    run |= {"before": 2.0, "before_gpa": 2.0, "constant_velocity": 1.5, "opencv_vo": 0.5}
-                out.append(run)
-            return out
-
-    monkeypatch.setattr(benchmark, "ProcessPoolExecutor", Pool)
+    monkeypatch.setattr(benchmark, "ProcessPoolExecutor", fake_pool(scheduled, score))
     monkeypatch.setattr(benchmark, "KITTI_CLIP", Path("/nonexistent"))
     first, later = tmp_path / "s0.json", tmp_path / "s12.json"
     assert benchmark.main(["--only", "suite", "--seeds", "1", "--json", str(first)]) == 0
