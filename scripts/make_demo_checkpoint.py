@@ -542,6 +542,10 @@ class TrainState:
         return torch.load(self.path, map_location="cpu", weights_only=True)
 
 
+class ResumeError(ValueError):
+    """A resumed run asked for something its saved state cannot give (shown without a traceback)."""
+
+
 def train(
     settings: Settings,
     state_dir: Path | None = None,
@@ -566,7 +570,7 @@ def train(
         settings = Settings(**saved["settings"])
         if schedule_steps is not None:
             if schedule_steps <= int(saved["step"]):
-                raise ValueError(
+                raise ResumeError(
                     f"--steps {schedule_steps}: the run in {state.path} is already at step "
                     f"{saved['step']}; a resumed schedule must end later than that"
                 )
@@ -764,16 +768,19 @@ def main(argv: list[str] | None = None) -> Path | None:
     torch.set_num_threads(args.threads)
     fields = {f.name for f in dataclasses.fields(Settings)}
     settings = Settings(**{k: v for k, v in vars(args).items() if k in fields})
-    model, finished = train(
-        settings,
-        args.state,
-        args.resume,
-        args.minutes,
-        args.eval_every,
-        save_minutes=args.save_minutes,
-        render_workers=args.render_workers,
-        schedule_steps=args.schedule_steps,
-    )
+    try:
+        model, finished = train(
+            settings,
+            args.state,
+            args.resume,
+            args.minutes,
+            args.eval_every,
+            save_minutes=args.save_minutes,
+            render_workers=args.render_workers,
+            schedule_steps=args.schedule_steps,
+        )
+    except ResumeError as error:
+        raise SystemExit(f"make_demo_checkpoint.py: {error}") from None
     if not finished:
         print(f"schedule unfinished: continue with --state {args.state} --resume", flush=True)
         return None

@@ -185,3 +185,7 @@ def test_resume_with_steps_retargets_the_schedule(script, tmp_path, monkeypatch)
     args = script.parse_args(["--state", str(tmp_path), "--resume"])
     assert args.schedule_steps is None and args.steps == script.Settings().steps
     assert script.parse_args(["--state", str(tmp_path), "--resume", "--steps", "7"]).schedule_steps == 7
+    with pytest.raises(SystemExit, match="already at step 3"):
+        script.main(
+            ["--state", str(tmp_path), "--resume", "--steps", "3", "--threads", str(torch.get_num_threads())]
+        )
