@@ -4,17 +4,18 @@
 # The suite swaps in each target with data.train=[...] eval.sequences=[...]; demo.yaml names one.
 #
 # Initialisation: "VGGT + Full" of Table II (keep every pretrained weight, read the heads as GPA
-# branches). The paper's "w/o Heads" row is `backbone.init=heads`. Fresh heads learn at the same
-# rate as the rest (optim.fresh_lr_scale 1, no head-only warm-up): on the demo target a faster fresh
-# camera head makes the per-window translation jitter (ATE 2.73 m at x1, 3.98 at x3, 5.26 at x10 with
-# a 50-step head-only warm-up; a 30-step head-only warm-up at x1 changes nothing, 2.72 m).
+# branches). The paper's "w/o Heads" row is `backbone.init=heads`: with the current packaged file it
+# won one seed (mean ATE 1.309 m against 1.427) but lost over three (1.536 against 1.425, seed spread
+# up to 1.1 m; benchmarks/RESULTS.md, Table II). Fresh heads learn at the same rate as the rest
+# (optim.fresh_lr_scale 1, no head-only warm-up): a faster fresh camera head makes the per-window
+# translation jitter.
 #
 # Depth: the pretrained depth head is read as it is (heads.depth_reading: auto -> vggt with init
 # full), clamped to [0.05, 80] network units: the paper's normalised inverse depth compresses a
-# pretrained head's depth (demo AbsRel 0.436 against 0.368) and a floor of 0.5 clamps the near
-# road. Chosen on the whole suite (benchmarks/RESULTS.md): mean ATE after adaptation 1.482 m with
-# min_depth 0.05, 1.588 with 0.5, 1.666 with the monodepth2 reading; lr 2e-4 is worse (>= 1.6 on
-# every target run).
+# pretrained head's depth and a floor of 0.5 clamps the near road. Chosen on the whole suite with
+# the previous packaged file (mean ATE after adaptation 1.482 m with min_depth 0.05, 1.588 with 0.5,
+# 1.666 with the monodepth2 reading; lr 2e-4 worse on every target run) and re-checked with the
+# current one (seed 0: 1.427 m; lr 1e-4 1.452; 300 steps 1.432).
 #
 # Step budget: a short, gentle adaptation (150 steps at lr 5e-5; global-attention blocks at a tenth
 # of that through base's lr_scale, frame blocks frozen).
