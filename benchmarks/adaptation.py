@@ -5,9 +5,10 @@ Every target (each synthetic preset on turning routes, plus the real KITTI 06 cl
 using the benchmark recipe (``--recipe``, default ``bench``: the packaged recipe the demo also
 inherits from) and scored with the one evaluation path of ``gpa-adapt fit``. Per target it prints,
 all Sim(3)-aligned ATE RMSE in metres: constant velocity, OpenCV VO, the unadapted network read with
-VGGT's heads and with the GPA heads, and the adapted network (mean ± std over seeds). Then the
-Table II rows (``backbone.init`` full / heads / attention / dino) and the ten Table IV ablations on
-the same suite, ranked by their mean ATE next to the paper's ranking (its KITTI 09 column).
+VGGT's heads and with the GPA heads, and the adapted network (mean ± std over seeds), then the depth
+AbsRel of the same readings (median-scaled). Then the Table II rows (``backbone.init`` full / heads /
+attention / dino) and the ten Table IV ablations on the same suite, ranked by their mean ATE next to
+the paper's ranking (its KITTI 09 column).
 
     python benchmarks/adaptation.py                  # the whole benchmark (about an hour on 2 cores)
     python benchmarks/adaptation.py --quick          # 2 targets, 1 seed, no Table II / IV (minutes)
@@ -121,6 +122,8 @@ def run_one(job: dict[str, Any]) -> dict[str, Any]:
     for tag in ("before", "before_gpa", "after"):
         if tag in summary:
             out[tag] = summary[tag]["ate_rmse"]
+            if "depth" in summary[tag]:
+                out[f"{tag}_abs_rel"] = summary[tag]["depth"]["abs_rel"]
     for name, result in summary.get("baselines", {}).items():
         out[name] = result["ate_rmse"]
     return out
@@ -285,6 +288,7 @@ def report(results: list[dict[str, Any]], suite: dict[str, str]) -> None:
             f"< constant velocity on {counts['constant_velocity']}, < OpenCV VO on {counts['opencv_vo']}"
         )
         print(f"adapted beats constant velocity and both unadapted readings on {wins} of {n} targets")
+        depth_report(suite_runs, suite)
     for kind, title in (("table2", "Table II (backbone.init)"), ("table4", "Table IV ablations")):
         runs = [r for r in results if r["kind"] == kind]
         if not runs:
@@ -305,6 +309,28 @@ def report(results: list[dict[str, Any]], suite: dict[str, str]) -> None:
             common = [n for n in paper_rank if n in ours]
             rho = _spearman([ours.index(n) for n in common], [paper_rank.index(n) for n in common])
             print(f"  rank correlation with the paper (Spearman): {rho:.2f}")
+
+
+def depth_report(suite_runs: list[dict[str, Any]], suite: dict[str, str]) -> None:
+    """Print the suite's depth AbsRel (median-scaled, against the targets' true depth) before and
+    after adaptation, so that a recipe is not chosen on the trajectory alone (runs saved before
+    depth was recorded show ``-``)."""
+    columns = ("before_abs_rel", "before_gpa_abs_rel", "after_abs_rel")
+    if not any(c in r for r in suite_runs for c in columns):
+        return
+    print("\ndepth AbsRel, median-scaled; after = mean ± std over training seeds")
+    print(f"{'target':<22}" + "".join(f"{c:>22}" for c in columns))
+    better, n = 0, 0
+    for label in suite:
+        runs = [r for r in suite_runs if r["target"] == label]
+        if not runs:
+            continue
+        cells = {c: [r[c] for r in runs if c in r] for c in columns}
+        print(f"{label:<22}" + "".join(f"{_fmt(cells[c]):>22}" for c in columns))
+        if cells["before_abs_rel"] and cells["after_abs_rel"]:
+            n += 1
+            better += statistics.mean(cells["after_abs_rel"]) < statistics.mean(cells["before_abs_rel"])
+    print(f"adapted depth (mean over seeds) < before on {better} of {n} targets")
 
 
 def _spearman(a: list[int], b: list[int]) -> float:

@@ -97,3 +97,42 @@ def test_later_seeds_run_apart_and_merge_into_one_report(benchmark, monkeypatch,
     targets = len(benchmark.PRESETS) * len(benchmark.ROUTES)
     assert f"< before on 2 of {targets} targets" in out
     assert "< constant velocity on 2" in out and "< OpenCV VO on 0" in out
+
+
+def test_suite_reports_depth_next_to_the_trajectory(benchmark, monkeypatch, capsys, tmp_path):
+    """A run's depth AbsRel is reported per target and counted against the unadapted network's."""
+
+    def score(job: dict) -> dict:
+        snow = job["target"].startswith("snow/")
+        run = {"after": 1.0, "after_abs_rel": 0.20 if snow else 0.40 + 0.02 * job["seed"]}
+        if job["score_before"]:
+            run |= {"before": 2.0, "before_gpa": 2.0, "before_abs_rel": 0.30, "before_gpa_abs_rel": 0.30}
+        return run
+
+    monkeypatch.setattr(benchmark, "ProcessPoolExecutor", fake_pool([], score))
+    monkeypatch.setattr(benchmark, "KITTI_CLIP", Path("/nonexistent"))
+    assert benchmark.main(["--only", "suite", "--seeds", "2", "--json", str(tmp_path / "d.json")]) == 0
+    out = capsys.readouterr().out
+    assert "depth AbsRel, median-scaled" in out
+    assert "0.410 ± 0.014" in out  # seeds 0 and 1 of a non-snow target
+    assert f"adapted depth (mean over seeds) < before on 2 of {len(benchmark.PRESETS) * 2} targets" in out
+
+
+def test_run_one_keeps_the_depth_metrics_of_the_summary(benchmark, monkeypatch):
+    """``run_one`` copies each reading's ATE and depth AbsRel from the fit summary."""
+    import torch
+
+    import gpa_adapt.adapt
+
+    summary = {
+        "before": {"ate_rmse": 2.0, "depth": {"abs_rel": 0.3}},
+        "after": {"ate_rmse": 1.0, "depth": {"abs_rel": 0.2}},
+        "baselines": {"constant_velocity": {"ate_rmse": 1.5}},
+    }
+    monkeypatch.setattr(gpa_adapt.adapt, "fit", lambda recipe, out, say: summary)
+    job = {"recipe": "bench", "threads": torch.get_num_threads(), "overrides": []}
+    job |= {"spec": "synth:clear?frames=8", "seed": 0, "score_before": True}
+    job["baselines"] = ["constant_velocity"]
+    out = benchmark.run_one(job)
+    assert out["after"] == 1.0 and out["after_abs_rel"] == 0.2 and out["before_abs_rel"] == 0.3
+    assert out["constant_velocity"] == 1.5 and "before_gpa_abs_rel" not in out
