@@ -321,15 +321,21 @@ def depth_report(suite_runs: list[dict[str, Any]], suite: dict[str, str]) -> Non
     print("\ndepth AbsRel, median-scaled; after = mean ± std over training seeds")
     print(f"{'target':<22}" + "".join(f"{c:>22}" for c in columns))
     better, n = 0, 0
+    means: dict[str, list[float]] = {c: [] for c in columns}
     for label in suite:
         runs = [r for r in suite_runs if r["target"] == label]
         if not runs:
             continue
         cells = {c: [r[c] for r in runs if c in r] for c in columns}
         print(f"{label:<22}" + "".join(f"{_fmt(cells[c]):>22}" for c in columns))
-        if cells["before_abs_rel"] and cells["after_abs_rel"]:
+        if all(cells.values()):
             n += 1
             better += statistics.mean(cells["after_abs_rel"]) < statistics.mean(cells["before_abs_rel"])
+            for c in columns:
+                means[c].append(statistics.mean(cells[c]))
+    if n:
+        row = "".join(f"{statistics.mean(means[c]):>22.3f}" for c in columns)
+        print(f"{f'mean ({n} targets)':<22}{row}")
     print(f"adapted depth (mean over seeds) < before on {better} of {n} targets")
 
 

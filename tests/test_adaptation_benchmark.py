@@ -115,6 +115,8 @@ def test_suite_reports_depth_next_to_the_trajectory(benchmark, monkeypatch, caps
     out = capsys.readouterr().out
     assert "depth AbsRel, median-scaled" in out
     assert "0.410 ± 0.014" in out  # seeds 0 and 1 of a non-snow target
+    mean_row = next(line for line in out.splitlines() if line.startswith("mean (8 targets)"))
+    assert [float(v) for v in mean_row.split()[3:]] == pytest.approx([0.30, 0.30, 0.3575], abs=6e-4)
     assert f"adapted depth (mean over seeds) < before on 2 of {len(benchmark.PRESETS) * 2} targets" in out
 
 
