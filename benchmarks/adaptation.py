@@ -262,11 +262,7 @@ def report(results: list[dict[str, Any]], suite: dict[str, str]) -> None:
         wins = 0
         counts = {"before": 0, "before_gpa": 0, "both": 0, "constant_velocity": 0, "opencv_vo": 0}
         means: dict[str, list[float]] = {c: [] for c in columns}
-        for label in suite:
-            runs = [r for r in suite_runs if r["target"] == label]
-            if not runs:
-                continue
-            cells = {c: [r[c] for r in runs if c in r] for c in columns}
+        for label, cells in target_cells(suite_runs, suite, columns):
             mean = {c: statistics.mean(v) if v else math.nan for c, v in cells.items()}
             beats = all(mean["after"] < mean[c] for c in ("constant_velocity", "before", "before_gpa"))
             wins += beats
@@ -311,6 +307,18 @@ def report(results: list[dict[str, Any]], suite: dict[str, str]) -> None:
             print(f"  rank correlation with the paper (Spearman): {rho:.2f}")
 
 
+def target_cells(
+    suite_runs: list[dict[str, Any]], suite: dict[str, str], columns: tuple[str, ...]
+) -> list[tuple[str, dict[str, list[float]]]]:
+    """``[(target, {column: values over its runs})]`` in suite order, targets without runs left out."""
+    found = []
+    for label in suite:
+        runs = [r for r in suite_runs if r["target"] == label]
+        if runs:
+            found.append((label, {c: [r[c] for r in runs if c in r] for c in columns}))
+    return found
+
+
 def depth_report(suite_runs: list[dict[str, Any]], suite: dict[str, str]) -> None:
     """Print the suite's depth AbsRel (median-scaled, against the targets' true depth) before and
     after adaptation, so that a recipe is not chosen on the trajectory alone (runs saved before
@@ -322,11 +330,7 @@ def depth_report(suite_runs: list[dict[str, Any]], suite: dict[str, str]) -> Non
     print(f"{'target':<22}" + "".join(f"{c:>22}" for c in columns))
     better, n = 0, 0
     means: dict[str, list[float]] = {c: [] for c in columns}
-    for label in suite:
-        runs = [r for r in suite_runs if r["target"] == label]
-        if not runs:
-            continue
-        cells = {c: [r[c] for r in runs if c in r] for c in columns}
+    for label, cells in target_cells(suite_runs, suite, columns):
         print(f"{label:<22}" + "".join(f"{_fmt(cells[c]):>22}" for c in columns))
         if all(cells.values()):
             n += 1
