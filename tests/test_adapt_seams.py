@@ -129,3 +129,19 @@ def test_adapted_weights_do_not_depend_on_what_was_evaluated_before_training(tmp
         runs[name] = load_module(out / "adapted.safetensors", EVAL).model.state_dict()
     assert runs["plain"].keys() == runs["scored"].keys()
     assert all(torch.equal(runs["plain"][k], runs["scored"][k]) for k in runs["plain"])
+
+
+def test_a_fit_that_cannot_move_the_weights_scores_the_unadapted_gpa_reading(tmp_path):
+    """With the rate at ~0, "after" (adapted checkpoint, reloaded, chained) equals "before_gpa":
+    the adaptation's own path adds nothing to the scores, so every before/after gap is training."""
+    from gpa_adapt.adapt import fit
+
+    spec = "synth:clear?route=curves&frames=12&seed=5&size=56x168"
+    overrides = [f"data.train=[{spec}]", f"eval.sequences=[{spec}]", "eval.baselines=[]", "eval.plot=false"]
+    overrides += ["trainer.max_steps=2", "optim.lr=1e-12", "trainer.enable_progress_bar=false"]
+    summary = fit(load_recipe("bench", overrides), tmp_path / "run", say=lambda _: None)
+    before, after = summary["before_gpa"], summary["after"]
+    assert summary["global_step"] == 2
+    assert after["ate_rmse"] == pytest.approx(before["ate_rmse"], rel=1e-5)
+    assert after["depth"]["abs_rel"] == pytest.approx(before["depth"]["abs_rel"], rel=1e-5)
+    assert summary["before"]["ate_rmse"] != pytest.approx(before["ate_rmse"], rel=1e-3)  # readings differ
