@@ -507,6 +507,10 @@ def learning_rate_factor(step: int, steps: int, warmup: int = 200) -> float:
     return min(1.0, (step + 1) / warmup) * (0.02 + 0.98 * 0.5 * (1 + math.cos(math.pi * progress)))
 
 
+class ResumeError(ValueError):
+    """A resumed run asked for something its saved state cannot give (shown without a traceback)."""
+
+
 class TrainState:
     """Network, optimiser, step and random streams of a run, saved atomically to ``DIR/state.pt``.
 
@@ -538,12 +542,8 @@ class TrainState:
 
     def load(self) -> dict[str, Any]:
         if self.path is None or not self.path.is_file():
-            raise SystemExit(f"--resume: no saved state at {self.path}")
+            raise ResumeError(f"--resume: no saved state at {self.path}")
         return torch.load(self.path, map_location="cpu", weights_only=True)
-
-
-class ResumeError(ValueError):
-    """A resumed run asked for something its saved state cannot give (shown without a traceback)."""
 
 
 def train(

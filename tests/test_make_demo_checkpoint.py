@@ -185,7 +185,10 @@ def test_resume_with_steps_retargets_the_schedule(script, tmp_path, monkeypatch)
     args = script.parse_args(["--state", str(tmp_path), "--resume"])
     assert args.schedule_steps is None and args.steps == script.Settings().steps
     assert script.parse_args(["--state", str(tmp_path), "--resume", "--steps", "7"]).schedule_steps == 7
+    threads = ["--threads", str(torch.get_num_threads())]
     with pytest.raises(SystemExit, match="already at step 3"):
-        script.main(
-            ["--state", str(tmp_path), "--resume", "--steps", "3", "--threads", str(torch.get_num_threads())]
-        )
+        script.main(["--state", str(tmp_path), "--resume", "--steps", "3", *threads])
+    empty = tmp_path / "empty"
+    with pytest.raises(SystemExit, match=f"--resume: no saved state at {empty / 'state.pt'}"):
+        script.main(["--state", str(empty), "--resume", *threads])
+    assert not empty.exists()  # nothing written for a run that cannot resume
