@@ -15,14 +15,23 @@ four times the tokens per frame, as a 7-pixel patch at the stand-in's size), nex
 held-out error from the committed pre-training curve (``benchmarks/results/pretrain/curve.csv``,
 patches x patch size), so one table says whether the tokens a network reads can resolve the steps.
 
-    python benchmarks/translation_signal.py            # about 20 s
+``--readout STEPS`` asks whether that error is the aggregator's or its read-out's: on the committed
+state, frozen, a fresh linear probe and a two-hidden-layer MLP probe are trained side by side on
+the same batches of the pre-training's own windows and scored on its held-out learning-curve
+windows next to the committed linear probe.
+
+    python benchmarks/translation_signal.py                  # about 40 s
+    python benchmarks/translation_signal.py --readout 3000   # + about 10 minutes on 1 thread
 """
 
 from __future__ import annotations
 
 import argparse
 import csv
+import importlib.util
 import statistics
+import sys
+import time
 from pathlib import Path
 
 import torch
@@ -36,6 +45,8 @@ WINDOW = 6
 STREETS = (("junctions", 9101), ("curves", 9102), ("junctions", 9103), ("curves", 9104))
 MAX_DEPTH = 80.0
 CURVE = Path(__file__).resolve().parent / "results" / "pretrain" / "curve.csv"
+STATE = CURVE.with_name("state.pt")
+PRETRAIN_SCRIPT = Path(__file__).resolve().parents[1] / "scripts" / "make_demo_checkpoint.py"
 
 
 def displacement_parts(
@@ -110,10 +121,89 @@ def probe_error(path: Path = CURVE) -> tuple[int, float, float] | None:
     return int(last["step"]), float(last["flow_l1"]), float(last["flow_l1_prior"])
 
 
+def _pretrain_module():
+    """``scripts/make_demo_checkpoint.py`` as a module (registered, as its dataclasses need)."""
+    if "make_demo_checkpoint" in sys.modules:
+        return sys.modules["make_demo_checkpoint"]
+    spec = importlib.util.spec_from_file_location("make_demo_checkpoint", PRETRAIN_SCRIPT)
+    module = importlib.util.module_from_spec(spec)
+    sys.modules[spec.name] = module
+    spec.loader.exec_module(module)
+    return module
+
+
+def readout_probe(
+    steps: int,
+    state: Path = STATE,
+    sequences: int = 8,
+    batch: int = 8,
+    report_every: int = 500,
+    seed: int = 1,
+    frames: int = 60,
+) -> list[dict[str, float]]:
+    """Held-out flow L1 (patches) of a fresh linear and a fresh MLP probe trained ``steps`` steps on the
+    frozen aggregator of ``state``, with the committed probe's; one row per ``report_every`` steps."""
+    pretrain = _pretrain_module()
+    saved = torch.load(state, map_location="cpu", weights_only=True)
+    settings = pretrain.Settings(**saved["settings"])
+    model = pretrain.build_vggt(pretrain.stand_in_config(settings))
+    model.load_state_dict(saved["model"])
+    model.eval().requires_grad_(False)
+    committed = pretrain.FlowProbe(model)  # its hook keeps the last layer's tokens of every pass
+    committed.load_state_dict(saved["flow_probe"])
+    dim = 2 * settings.width
+    probes = {
+        "linear": torch.nn.Linear(dim, 2),
+        "mlp": torch.nn.Sequential(
+            torch.nn.Linear(dim, 256), torch.nn.GELU(), torch.nn.Linear(256, 256), torch.nn.GELU(),
+            torch.nn.Linear(256, 2),
+        ),
+    }  # fmt: skip
+    optimizer = torch.optim.AdamW([p for probe in probes.values() for p in probe.parameters()], lr=1e-3)
+    data = pretrain.render_training_set(sequences, frames, seed=100 + settings.seed)
+    curve = pretrain.LearningCurve(frames, settings.patch)
+    generator = torch.Generator().manual_seed(seed)
+    first = model.aggregator.patch_start_idx
+
+    def predict(images: torch.Tensor) -> dict[str, torch.Tensor]:
+        with torch.no_grad():
+            model.aggregator(images, [-1])
+        tokens = committed.tokens[:, :, first:].float()
+        shape = (*tokens.shape[:2], images.shape[-2] // settings.patch, -1, 2)
+        heads = {"committed": committed.linear, **probes}
+        return {name: head(tokens).reshape(shape) for name, head in heads.items()}
+
+    def score() -> dict[str, float]:
+        predicted: dict[str, list[torch.Tensor]] = {}
+        with torch.no_grad():
+            for j in range(0, len(curve.windows), 8):
+                images = torch.stack([w["images"] for w in curve.windows[j : j + 8]])
+                for name, flow in predict(images).items():
+                    predicted.setdefault(name, []).extend(flow)
+        return {name: curve.flow_l1(flows) for name, flows in predicted.items()}
+
+    rows = []
+    start = time.time()
+    for step in range(1, steps + 1):
+        window = int(torch.randint(2, 7, (1,), generator=generator))
+        sample = pretrain.sample_batch(data, batch, window, generator, 3, 0.0, True, settings.patch)
+        valid = sample["flow_valid"][:, 1:]
+        predicted = predict(sample["images"])
+        loss = sum((predicted[name] - sample["flow"]).abs().sum(-1)[:, 1:][valid].mean() for name in probes)
+        optimizer.zero_grad(set_to_none=True)
+        loss.backward()
+        optimizer.step()
+        if step % report_every == 0 or step == steps:
+            rows.append({"step": step, "seconds": time.time() - start, **score(), "zero": curve.zero_flow_l1})
+            print("readout " + "  ".join(f"{k} {v:.4f}" for k, v in rows[-1].items()), flush=True)
+    return rows
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--scales", type=int, nargs="+", default=[1, 2], help="multiples of 56x168")
     parser.add_argument("--threads", type=int, default=1)
+    parser.add_argument("--readout", type=int, default=0, metavar="STEPS", help="also the read-out probe")
     args = parser.parse_args(argv)
     torch.set_num_threads(args.threads)
     probe = probe_error()
@@ -135,6 +225,8 @@ def main(argv: list[str] | None = None) -> int:
             f"patches = {flow * PATCH:.1f} px at {SIZE[0]}x{SIZE[1]} "
             f"(position prior {prior:.3f} = {prior * PATCH:.1f} px)"
         )
+    if args.readout:
+        readout_probe(args.readout)
     return 0
 
 

@@ -446,12 +446,14 @@ class LearningCurve:
         translations = torch.stack([w["pose_enc"][1:, :3] for w in self.windows])
         self.constant = translations.reshape(-1, 3).median(0).values
         self.constant_l1 = float((translations - self.constant).abs().mean())
-        self.zero_flow_l1 = self._flow_l1([torch.zeros_like(w["flow"]) for w in self.windows])
+        self.zero_flow_l1 = self.flow_l1([torch.zeros_like(w["flow"]) for w in self.windows])
         flows = torch.stack([w["flow"] for w in self.windows])
         prior = flows.median(0).values  # per frame of the window and patch: the flow position alone gives
-        self.prior_flow_l1 = self._flow_l1([prior] * len(self.windows))
+        self.prior_flow_l1 = self.flow_l1([prior] * len(self.windows))
 
-    def _flow_l1(self, predicted: list[torch.Tensor]) -> float:
+    def flow_l1(self, predicted: list[torch.Tensor]) -> float:
+        """Mean patch-flow L1 of ``predicted`` (one ``(S, h, w, 2)`` per held-out window) over
+        frames 1.. and valid patches, in patches."""
         errors = [
             (p - w["flow"]).abs().sum(-1)[1:][w["flow_valid"][1:]] for p, w in zip(predicted, self.windows)
         ]
@@ -496,7 +498,7 @@ class LearningCurve:
         }
         if flow_probe is not None:
             measured.update(
-                flow_l1=self._flow_l1(flows), flow_l1_zero=self.zero_flow_l1, flow_l1_prior=self.prior_flow_l1
+                flow_l1=self.flow_l1(flows), flow_l1_zero=self.zero_flow_l1, flow_l1_prior=self.prior_flow_l1
             )
         return measured
 

@@ -51,3 +51,13 @@ def test_patch_mean_ignores_invalid_pixels_and_drops_mostly_empty_patches(signal
     assert ok.tolist() == [[[True, False], [True, True]]]
     assert mean[0, 1, 0] == pytest.approx((9 + 12 + 13) / 3)
     assert mean[0, 0, 0] == pytest.approx((0 + 1 + 4 + 5) / 4)
+
+
+def test_readout_probe_scores_the_committed_probe_and_trains_two_fresh_ones(signal):
+    """On the committed pre-training state (benchmarks/results/pretrain/state.pt)."""
+    rows = signal.readout_probe(2, sequences=1, batch=2, report_every=1, frames=12)
+    assert [row["step"] for row in rows] == [1, 2]
+    last = rows[-1]
+    # the committed probe was trained with the aggregator: it places patches far better than zero flow
+    assert last["committed"] < 0.6 * last["zero"]
+    assert all(math.isfinite(last[name]) and last[name] > 0 for name in ("linear", "mlp"))
