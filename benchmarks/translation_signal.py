@@ -185,8 +185,11 @@ def readout_probe(
     rows = []
     start = time.time()
     for step in range(1, steps + 1):
-        window = int(torch.randint(2, 7, (1,), generator=generator))
-        sample = pretrain.sample_batch(data, batch, window, generator, 3, 0.0, True, settings.patch)
+        window = int(torch.randint(settings.min_window, settings.max_window + 1, (1,), generator=generator))
+        # the probe's data is rendered without the margin that turned cameras need: no rotation jitter
+        sample = pretrain.sample_batch(
+            data, batch, window, generator, settings.max_step, 0.0, with_points=True, patch=settings.patch
+        )
         valid = sample["flow_valid"][:, 1:]
         predicted = predict(sample["images"])
         loss = sum((predicted[name] - sample["flow"]).abs().sum(-1)[:, 1:][valid].mean() for name in probes)
