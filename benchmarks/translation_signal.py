@@ -185,7 +185,7 @@ def readout_probe(
     rows = []
     start = time.time()
     for step in range(1, steps + 1):
-        window = int(torch.randint(settings.min_window, settings.max_window + 1, (1,), generator=generator))
+        window = pretrain.sample_window_length(settings, generator)
         # the probe's data is rendered without the margin that turned cameras need: no rotation jitter
         sample = pretrain.sample_batch(
             data, batch, window, generator, settings.max_step, 0.0, with_points=True, patch=settings.patch

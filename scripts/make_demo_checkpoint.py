@@ -280,6 +280,11 @@ def patch_flow(
     return (mean / patch).float(), count >= 0.5
 
 
+def sample_window_length(settings: Settings, generator: torch.Generator) -> int:
+    """One training window's frame count, uniform in ``[min_window, max_window]``."""
+    return int(torch.randint(settings.min_window, settings.max_window + 1, (1,), generator=generator))
+
+
 def sample_batch(
     sequences: list,
     batch: int,
@@ -623,7 +628,7 @@ def train(
         progress_steps = (time.time() - start) / timed * settings.steps if timed else step
         for group in optimizer.param_groups:
             group["lr"] = settings.lr * learning_rate_factor(int(progress_steps), settings.steps)
-        window = int(torch.randint(settings.min_window, settings.max_window + 1, (1,), generator=generator))
+        window = sample_window_length(settings, generator)
         batch = sample_batch(
             data, settings.batch, window, generator, settings.max_step, settings.rotation_jitter, with_points,
             patch,
