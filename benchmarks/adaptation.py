@@ -27,6 +27,7 @@ import argparse
 import fnmatch
 import json
 import math
+import re
 import statistics
 import sys
 import tempfile
@@ -95,6 +96,20 @@ def ablation_overrides(name: str) -> list[str]:
     return [o for o in diff(base, ablated, "") if o.startswith("loss.")]
 
 
+def training_spec(spec: str, overrides: list[str]) -> str:
+    """The spec a target is adapted on: with ``data.loss_scale=S`` a synthetic target is rendered at S
+    times its size (a camera of S times the resolution; the network still sees the evaluated size)."""
+    scales = [o.split("=", 1)[1] for o in overrides if o.startswith("data.loss_scale=")]
+    if not scales or not spec.startswith("synth:"):
+        return spec
+    scale = int(scales[-1])
+
+    def scaled(match: re.Match[str]) -> str:
+        return f"size={int(match.group(1)) * scale}x{int(match.group(2)) * scale}"
+
+    return re.sub(r"size=(\d+)x(\d+)", scaled, spec)
+
+
 def run_one(job: dict[str, Any]) -> dict[str, Any]:
     """One adaptation (worker process): returns the job with its summary metrics."""
     import torch
@@ -104,7 +119,7 @@ def run_one(job: dict[str, Any]) -> dict[str, Any]:
     from gpa_adapt.recipe import load_recipe
 
     overrides = [
-        f"data.train=[{job['spec']}]",
+        f"data.train=[{training_spec(job['spec'], job['overrides'])}]",
         f"eval.sequences=[{job['spec']}]",
         f"seed={job['seed']}",
         f"threads={job['threads']}",

@@ -138,3 +138,11 @@ def test_run_one_keeps_the_depth_metrics_of_the_summary(benchmark, monkeypatch):
     out = benchmark.run_one(job)
     assert out["after"] == 1.0 and out["after_abs_rel"] == 0.2 and out["before_abs_rel"] == 0.3
     assert out["constant_velocity"] == 1.5 and "before_gpa_abs_rel" not in out
+
+
+def test_a_loss_scale_renders_synthetic_training_targets_at_that_multiple(benchmark):
+    spec = "synth:snow?route=junctions&frames=60&seed=5031&size=56x168"
+    assert benchmark.training_spec(spec, ["data.loss_scale=2"]) == spec.replace("56x168", "112x336")
+    assert benchmark.training_spec(spec, ["optim.lr=1e-5"]) == spec
+    # a real sequence keeps its files; its native resolution is what the larger data.resize reads
+    assert benchmark.training_spec("kitti:/data/06", ["data.loss_scale=3"]) == "kitti:/data/06"

@@ -85,6 +85,14 @@ def _check_data(recipe: Recipe) -> None:
     _integer("data.num_workers", data.num_workers, 0, "0 (load in the main process) or more workers")
     _size("data.resize", data.resize, keep_aspect=True)
     _choice("data.mode", data.mode, _RESIZE_MODES)
+    _integer("data.loss_scale", data.loss_scale, 1, "a positive integer (1: the loss at the network's size)")
+    if data.loss_scale > 1 and not isinstance(data.resize, list | tuple):
+        raise _fail(
+            "data.loss_scale",
+            data.loss_scale,
+            f"1 unless data.resize is an explicit [H, W] (it is {data.resize!r}): the network's input"
+            " size is what the loss resolution is a multiple of",
+        )
     from gpa_adapt.data.transforms import WindowAugment
 
     try:

@@ -135,6 +135,9 @@ class DataSection:
     ``train`` / ``val`` / ``predict``: sequence specs (``kitti:/data/07``, ``synth:snow?seed=7``, a
     mapping with ``path``); ``window``: frames per window S; ``resize``: ``[H, W]``, ``keep_aspect``
     or None; ``seed``: window draws and augmentation (None: the recipe's ``seed``).
+    ``loss_scale``: the photometric loss runs at ``loss_scale`` x ``resize`` (frames are loaded at
+    that size; the network sees them area-downsampled to ``resize`` and its depth and confidence are
+    upsampled to the loss), so a small network input still gets a fine-grained training signal.
     """
 
     train: Any = field(default_factory=list)
@@ -145,6 +148,7 @@ class DataSection:
     stride: int | None = None
     resize: Any = field(default_factory=lambda: [518, 518])
     mode: str = "resize"
+    loss_scale: int = 1
     batch_size: int = 1
     windows_per_epoch: int = 1000
     augment: Any = True

@@ -25,10 +25,24 @@ from gpa_adapt.adapt.optim import build_optimizer
 from gpa_adapt.adapt.params import frozen_modules, trainable_parameters
 from gpa_adapt.backbone import VGGT, VGGTConfig, build_vggt
 from gpa_adapt.errors import CheckpointError, ConfigError, DataError
+from gpa_adapt.geometry.intrinsics import resize_intrinsics
 from gpa_adapt.losses import GPALoss, reverse_window_poses
 from gpa_adapt.recipe import Recipe, load_recipe, recipe_to_dict
 
-__all__ = ["GPAModule"]
+__all__ = ["GPAModule", "upsample_map"]
+
+
+
+def upsample_map(values: Tensor, size: tuple[int, int]) -> Tensor:
+    """Per-pixel maps ``(B, S, h, w)`` bilinearly resized to ``size`` = (H, W) (unchanged if equal)."""
+    if tuple(values.shape[-2:]) == tuple(size):
+        return values
+    b, s = values.shape[:2]
+    flat = torch.nn.functional.interpolate(
+        values.reshape(b * s, 1, *values.shape[-2:]), size=size, mode="bilinear", align_corners=False
+    )
+    return flat.reshape(b, s, *size)
+
 
 # Frozen modules are in eval mode on purpose (see GPAModule.train); Lightning warns about it at fit start.
 warnings.filterwarnings("ignore", message=r"Found \d+ module\(s\) in eval mode at the start of training")
@@ -177,18 +191,40 @@ class GPAModule(L.LightningModule):
     def _loss(self, batch: dict[str, Any]) -> Any:
         images = batch["images"]
         intrinsics = batch["intrinsics"].float()
-        out = self(images, intrinsics)
+        net_images, net_intrinsics = self._network_input(images, intrinsics)
+        out = self(net_images, net_intrinsics)
+        loss_hw = tuple(images.shape[-2:])
         loss_batch = {
             "images": images.float(),
-            "depth": out.depth,
-            "conf": out.conf,
+            "depth": upsample_map(out.depth, loss_hw),
+            "conf": upsample_map(out.conf, loss_hw),
             "poses": out.poses,
             "intrinsics": intrinsics,
-            "pred_intrinsics": out.intrinsics,
+            "pred_intrinsics": resize_intrinsics(out.intrinsics, tuple(net_images.shape[-2:]), loss_hw),
         }
         if "poses_reverse" in getattr(self.loss_fn, "requires", ()):
-            loss_batch["poses_reverse"] = reverse_window_poses(self(images.flip(1), intrinsics).poses)
+            loss_batch["poses_reverse"] = reverse_window_poses(self(net_images.flip(1), net_intrinsics).poses)
         return self.loss_fn(loss_batch)
+
+    def _network_input(self, images: Tensor, intrinsics: Tensor) -> tuple[Tensor, Tensor]:
+        """Windows ``(B, S, 3, H, W)`` at the loss size -> the network's input and its K.
+
+        With ``data.loss_scale`` s > 1 the loader delivers frames at s times ``data.resize``; the
+        network sees them area-downsampled (what the loader would have made at ``data.resize``).
+        """
+        scale = int(self.recipe.data.loss_scale)
+        if scale == 1:
+            return images, intrinsics
+        b, s, c, h, w = images.shape
+        if h % scale or w % scale:
+            raise DataError(
+                f"data.loss_scale={scale} needs windows whose size is a multiple of it, got {h}x{w}"
+            )
+        small = torch.nn.functional.interpolate(
+            images.reshape(b * s, c, h, w).float(), size=(h // scale, w // scale), mode="area"
+        )
+        net_hw = (h // scale, w // scale)
+        return small.reshape(b, s, c, *net_hw).to(images.dtype), resize_intrinsics(intrinsics, (h, w), net_hw)
 
     def _finite_everywhere(self, total: Tensor) -> bool:
         bad = (~torch.isfinite(total.detach())).float().reshape(1)
