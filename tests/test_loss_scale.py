@@ -124,3 +124,19 @@ def test_training_windows_are_loaded_at_the_loss_size():
     # the intrinsics are those of the loaded (loss-size) pixels: the rendered K itself at 56x112
     rendered = SequenceCache()(spec)
     torch.testing.assert_close(batch["intrinsics"][0].double(), rendered.K.double(), rtol=1e-5, atol=1e-4)
+
+
+def test_the_memory_plan_counts_the_loss_at_its_own_size():
+    from gpa_adapt.plan_activations import loss_activation_bytes
+    from gpa_adapt.plan_fit import plan_recipe, recipe_loss_shape
+
+    overrides = ["data.resize=[28,56]", "trainer.precision=32-true"]
+    one = plan_recipe(load_recipe("tiny", overrides), device="cpu")
+    recipe = load_recipe("tiny", [*overrides, "data.loss_scale=2"])
+    two = plan_recipe(recipe, device="cpu")
+    shape = recipe_loss_shape(recipe, recipe.data.window)
+    expected = loss_activation_bytes(recipe.data.window, shape.pairs, shape.group_cells, (56, 112), 1)
+    assert two.breakdown["loss"] == expected
+    assert 3.5 < two.breakdown["loss"] / one.breakdown["loss"] < 4.5
+    network = {k for k in one.breakdown if k not in ("loss", "time-reversed pass")}
+    assert {k: two.breakdown[k] for k in network} == {k: one.breakdown[k] for k in network}

@@ -265,6 +265,7 @@ def plan_memory(
     notes: tuple[str, ...] = (),
     loss: LossShape | None = None,
     reverse_pass: bool = False,
+    loss_hw: tuple[int, int] | None = None,
 ) -> MemoryPlan:
     """Predict the memory of one training step on ``batch_size`` windows of ``window`` frames.
 
@@ -277,7 +278,8 @@ def plan_memory(
     ``loss`` adds what the GPA objective keeps for backward (:func:`loss_activation_bytes`; None:
     the network alone, as ``tests/test_plan.py`` measures it). ``reverse_pass``: the loss also runs
     the network on the time-reversed window (``GPALoss.requires`` has ``poses_reverse``: the
-    ``cycle`` term of the paper's objective).
+    ``cycle`` term of the paper's objective). ``loss_hw``: the size the loss runs at when it is not
+    the network's (``data.loss_scale``; default ``image_hw``).
     """
     if precision not in PRECISIONS:
         raise ConfigError(f"plan precision {precision!r} unknown; expected one of {PRECISIONS}")
@@ -359,7 +361,9 @@ def plan_memory(
             breakdown[name] = dpt_activation_bytes(head, frames, grid, image_hw, name in trainable_units)
     first_pass = sum(v for k, v in breakdown.items() if k != "checkpoint recompute")
     if loss is not None:
-        breakdown["loss"] = loss_activation_bytes(window, loss.pairs, loss.group_cells, image_hw, batch_size)
+        breakdown["loss"] = loss_activation_bytes(
+            window, loss.pairs, loss.group_cells, loss_hw or image_hw, batch_size
+        )
     held_in_backward = 0
     if reverse_pass:
         # the time-reversed forward, whole until its depth is dropped, then without the dense heads

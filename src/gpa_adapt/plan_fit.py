@@ -112,6 +112,7 @@ def plan_recipe(
         notes=notes,
         loss=recipe_loss_shape(recipe, window),
         reverse_pass=recipe_reverse_pass(recipe),
+        loss_hw=(int(size[0]) * recipe.data.loss_scale, int(size[1]) * recipe.data.loss_scale),
     )
 
 
