@@ -17,11 +17,17 @@
    translation scale agrees with its depth scale (``log(s_trans / s_depth)``: Sim(3) scale of the
    camera centres against the median ground-truth / predicted depth ratio). Chaining fixes each
    window's scale from depth, so a spread in this ratio becomes step-length jitter in the trajectory.
+5. With ``--scale-scan``: can ``GPALoss()`` tell a window's translation scale from the network's own
+   depth? Per window, the network's translations are multiplied by ``exp(a)`` over a grid and the
+   loss's argmin ``a*`` is compared with the correction ground truth asks for, ``log(s_trans /
+   s_depth)``, with the loss at the network's size and at twice it (``data.loss_scale=2``: frames
+   rendered at 2x, the network fed their area-downsampled copy, depth upsampled).
 
     python benchmarks/stand_in_diagnosis.py           # about 4 minutes on 1 thread
     python benchmarks/stand_in_diagnosis.py --quick   # fewer windows and iterations
     python benchmarks/stand_in_diagnosis.py --adapted runs/demo/adapted.safetensors
     python benchmarks/stand_in_diagnosis.py --checkpoint probe.safetensors   # another stand-in
+    python benchmarks/stand_in_diagnosis.py --windows-only --scale-scan      # sections 1 and 5
 
 Ratios are network / constant velocity, measured in the same process.
 """
@@ -85,6 +91,58 @@ def scale_agreement(module: GPAModule, seq, stride: int) -> dict[str, list[float
     return rows
 
 
+SCAN_LOGS = torch.linspace(-1.5, 2.0, 29)
+
+
+def scale_scan(predict, target: tuple[str, str, int], loss_scale: int, stride: int) -> dict[str, list[float]]:
+    """Per window: ``need`` = log(s_trans / s_depth) and ``argmin`` = the loss's preferred log scale.
+
+    ``predict(images (1, S, 3, h, w), K (1, 3, 3), idx)`` returns ``poses (S, 4, 4)``, ``depth (1, S, h,
+    w)`` and ``conf (1, S, h, w)`` at the network's size ``(56, 168)``; the loss runs at ``loss_scale``
+    times it. ``idx`` (the window's frames) lets an oracle answer with ground truth.
+    """
+    import torch.nn.functional as F
+
+    from gpa_adapt.adapt.module import upsample_map
+    from gpa_adapt.geometry.intrinsics import resize_intrinsics
+
+    preset, route, seed = target
+    size = (SIZE[0] * loss_scale, SIZE[1] * loss_scale)
+    seq = render_sequence(preset, 60, size=size, seed=seed, route=route, stops=0)
+    loss, rows = GPALoss(), {"need": [], "argmin": []}
+    for start in range(0, len(seq.images) - WINDOW + 1, stride):
+        idx = torch.arange(start, start + WINDOW)
+        truth = se3_inverse(seq.poses[idx[:1]]) @ seq.poses[idx]
+        images, K = seq.images[idx][None].float(), seq.K.float()[None]
+        small = F.interpolate(images[0], size=SIZE, mode="area")[None]
+        with torch.no_grad():
+            poses, depth, conf = predict(small, resize_intrinsics(K, size, SIZE), idx)
+            gt = F.interpolate(seq.depth[idx][:, None].double(), size=SIZE, mode="nearest")[:, 0]
+            valid = gt > 0
+            s_trans = float(umeyama(poses[:, :3, 3].double(), truth[:, :3, 3]).s)
+            s_depth = float((gt[valid] / depth[0].double()[valid]).median())
+            batch = {"images": images, "intrinsics": K}
+            batch["depth"], batch["conf"] = upsample_map(depth, size), upsample_map(conf, size)
+            values = []
+            for log_scale in SCAN_LOGS:
+                scaled = poses.clone()
+                scaled[:, :3, 3] *= math.exp(float(log_scale))
+                values.append(float(loss({**batch, "poses": scaled[None]}).total))
+        rows["need"].append(math.log(s_trans / s_depth))
+        rows["argmin"].append(float(SCAN_LOGS[int(torch.tensor(values).argmin())]))
+    return rows
+
+
+def network_predict(module: GPAModule):
+    """:func:`scale_scan`'s ``predict`` for a module's GPA reading."""
+
+    def predict(images, K, idx):
+        out = module(images, K)
+        return out.poses[0], out.depth, out.conf
+
+    return predict
+
+
 def optimise_poses(batch: dict, start: torch.Tensor, truth: torch.Tensor, iters: int) -> tuple:
     """Free per-frame corrections of ``start (S, 4, 4)`` (frame 0 fixed) under ``GPALoss()``."""
     loss = GPALoss()
@@ -112,6 +170,22 @@ def perturbed(truth: torch.Tensor, degrees: float, seed: int) -> torch.Tensor:
     return out
 
 
+def print_scale_scan(module: GPAModule, stride: int) -> None:
+    print("\n5. translation scale the loss prefers vs the one ground truth asks for (log, per window)")
+    header = f"{'loss size':>10}{'need sd':>9}{'argmin sd':>11}{'corr':>7}{'sd(need - argmin)':>19}"
+    print(f"   {'target':<26}{header}")
+    for target in (DEMO, *HELD_OUT):
+        for loss_scale in (1, 2):
+            rows = scale_scan(network_predict(module), target, loss_scale, stride)
+            need, best = torch.tensor(rows["need"]), torch.tensor(rows["argmin"])
+            corr = float(torch.corrcoef(torch.stack([need, best]))[0, 1])
+            label = "/".join(map(str, target))
+            print(
+                f"   {label:<26}{f'x{loss_scale}':>10}{float(need.std()):>9.2f}{float(best.std()):>11.2f}"
+                f"{corr:>7.2f}{float((need - best).std()):>19.2f}"
+            )
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--quick", action="store_true", help="stride 6, 100 iterations")
@@ -119,6 +193,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--start", type=int, default=14, help="first frame of the basin window")
     parser.add_argument("--checkpoint", default="demo", help="the stand-in to diagnose (default: packaged)")
     parser.add_argument("--windows-only", action="store_true", help="only section 1 (seconds)")
+    parser.add_argument("--scale-scan", action="store_true", help="section 5 (about 3 minutes)")
     parser.add_argument("--adapted", help="an exported adapted checkpoint of the demo target (section 4)")
     args = parser.parse_args(argv)
     torch.set_num_threads(args.threads)
@@ -135,6 +210,8 @@ def main(argv: list[str] | None = None) -> int:
             f"   {label:<34}{rows['net_t']:>14.3f}{rows['cv_t']:>8.3f}{rows['net_t'] / rows['cv_t']:>7.1f}"
             f"{rows['net_r']:>14.2f}{rows['cv_r']:>7.2f}{rows['net_r'] / rows['cv_r']:>7.2f}"
         )
+    if args.scale_scan:
+        print_scale_scan(GPAModule.from_backbone(args.checkpoint, "bench"), 12 if args.quick else 6)
     if args.windows_only:
         return 0
 

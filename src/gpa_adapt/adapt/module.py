@@ -32,7 +32,6 @@ from gpa_adapt.recipe import Recipe, load_recipe, recipe_to_dict
 __all__ = ["GPAModule", "upsample_map"]
 
 
-
 def upsample_map(values: Tensor, size: tuple[int, int]) -> Tensor:
     """Per-pixel maps ``(B, S, h, w)`` bilinearly resized to ``size`` = (H, W) (unchanged if equal)."""
     if tuple(values.shape[-2:]) == tuple(size):
