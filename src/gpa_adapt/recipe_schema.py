@@ -157,6 +157,12 @@ class DataSection:
     pin_memory: bool | None = None
     open_options: dict[str, Any] = field(default_factory=dict)
 
+    def loaded_size(self) -> Any:
+        """The size training windows are loaded at: ``resize`` times ``loss_scale`` (or ``resize``)."""
+        if isinstance(self.resize, list | tuple):
+            return tuple(int(v) * int(self.loss_scale) for v in self.resize)
+        return self.resize
+
 
 @dataclass
 class TrainerSection:

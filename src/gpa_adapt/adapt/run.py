@@ -78,7 +78,7 @@ def build_datamodule(recipe: Recipe, opened: SequenceCache, *, val_from_train: b
         window=data.window,
         step=data.step,
         stride=data.stride,
-        resize=_loaded_size(data),
+        resize=data.loaded_size(),
         mode=data.mode,
         batch_size=data.batch_size,
         windows_per_epoch=data.windows_per_epoch,
@@ -88,13 +88,6 @@ def build_datamodule(recipe: Recipe, opened: SequenceCache, *, val_from_train: b
         pin_memory=data.pin_memory,
         open_options=data.open_options or None,
     )
-
-
-def _loaded_size(data: Any) -> Any:
-    """The size training windows are loaded at: ``data.resize`` times ``data.loss_scale``."""
-    if isinstance(data.resize, list | tuple):
-        return tuple(int(v) * int(data.loss_scale) for v in data.resize)
-    return data.resize
 
 
 def _next_log_version(run_dir: Path) -> str:
