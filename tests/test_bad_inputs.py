@@ -250,3 +250,12 @@ def test_recipe_values_are_checked_with_their_key():
         with pytest.raises(ConfigError, match=key.replace(".", r"\.")):
             load_recipe("tiny", [override])
     assert os.environ.get("GPA_ADAPT_RUN_DIR") is None  # the CLI never leaks its run folder
+
+
+def test_an_override_that_is_not_yaml_exits_2_and_writes_nothing(tmp_path, capsys):
+    out = tmp_path / "run"
+    bad = "optim.groups=[{params:[aggregator.*],lr_scale:0.1}]"
+    code, err = run(capsys, "fit", "--recipe", "tiny", "--out", str(out), bad)
+    assert code == 2
+    one_line_error(err, "optim.groups")
+    assert not out.exists()

@@ -102,3 +102,11 @@ def test_threads_key_is_validated_and_applied(tmp_path):
         assert torch.get_num_threads() == 1
     finally:
         torch.set_num_threads(before)
+
+
+def test_an_override_whose_value_is_not_yaml_is_a_config_error_naming_it():
+    bad = "optim.groups=[{params:[aggregator.*],lr_scale:0.1}]"
+    with pytest.raises(ConfigError, match=r"override 'optim\.groups=.*not valid YAML"):
+        load_recipe("tiny", ["trainer.max_steps=3", bad])
+    good = load_recipe("tiny", ["optim.groups=[{params: [aggregator.*], lr_scale: 0.1}]"])
+    assert good.optim.groups[0].params == ["aggregator.*"] and good.optim.groups[0].lr_scale == 0.1

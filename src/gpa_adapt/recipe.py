@@ -225,6 +225,21 @@ def parse_overrides(overrides: Sequence[str]) -> DictConfig:
         return OmegaConf.from_dotlist(list(overrides))
     except OmegaConfBaseException as err:
         raise ConfigError(f"bad override in {list(overrides)}: {err}") from None
+    except yaml.YAMLError as err:
+        item = next((o for o in overrides if not _parses(o)), list(overrides))
+        where = str(err).splitlines()[0] if str(err) else type(err).__name__
+        raise ConfigError(
+            f"override {item!r}: its value is not valid YAML ({where}); write flow mappings with a"
+            " space after each colon, e.g. optim.groups=[{params: [aggregator.*], lr_scale: 0.1}]"
+        ) from None
+
+
+def _parses(item: str) -> bool:
+    try:
+        OmegaConf.from_dotlist([item])
+    except (OmegaConfBaseException, yaml.YAMLError):
+        return False
+    return True
 
 
 def load_recipe(
