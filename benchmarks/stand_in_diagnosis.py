@@ -103,8 +103,7 @@ def scale_scan(predict, target: tuple[str, str, int], loss_scale: int, stride: i
     """
     import torch.nn.functional as F
 
-    from gpa_adapt.adapt.module import upsample_map
-    from gpa_adapt.geometry.intrinsics import resize_intrinsics
+    from gpa_adapt.adapt.module import downsample_window, upsample_map
 
     preset, route, seed = target
     size = (SIZE[0] * loss_scale, SIZE[1] * loss_scale)
@@ -114,9 +113,8 @@ def scale_scan(predict, target: tuple[str, str, int], loss_scale: int, stride: i
         idx = torch.arange(start, start + WINDOW)
         truth = se3_inverse(seq.poses[idx[:1]]) @ seq.poses[idx]
         images, K = seq.images[idx][None].float(), seq.K.float()[None]
-        small = F.interpolate(images[0], size=SIZE, mode="area")[None]
         with torch.no_grad():
-            poses, depth, conf = predict(small, resize_intrinsics(K, size, SIZE), idx)
+            poses, depth, conf = predict(*downsample_window(images, K, loss_scale), idx)
             gt = F.interpolate(seq.depth[idx][:, None].double(), size=SIZE, mode="nearest")[:, 0]
             valid = gt > 0
             s_trans = float(umeyama(poses[:, :3, 3].double(), truth[:, :3, 3]).s)

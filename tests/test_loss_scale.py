@@ -140,3 +140,14 @@ def test_the_memory_plan_counts_the_loss_at_its_own_size():
     assert 3.5 < two.breakdown["loss"] / one.breakdown["loss"] < 4.5
     network = {k for k in one.breakdown if k not in ("loss", "time-reversed pass")}
     assert {k: two.breakdown[k] for k in network} == {k: one.breakdown[k] for k in network}
+
+
+def test_downsample_window_is_the_identity_at_scale_one_and_area_averages_otherwise():
+    from gpa_adapt.adapt.module import downsample_window
+
+    batch = _window()
+    same = downsample_window(batch["images"], batch["intrinsics"], 1)
+    assert same[0] is batch["images"] and same[1] is batch["intrinsics"]
+    small, K = downsample_window(batch["images"], batch["intrinsics"], 2)
+    torch.testing.assert_close(small[0, 1, :, 3, 5], batch["images"][0, 1, :, 6:8, 10:12].mean(dim=(-2, -1)))
+    torch.testing.assert_close(K[0, 0, 2], torch.tensor((55.5 + 0.5) / 2 - 0.5))

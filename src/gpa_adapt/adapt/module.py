@@ -29,7 +29,23 @@ from gpa_adapt.geometry.intrinsics import resize_intrinsics
 from gpa_adapt.losses import GPALoss, reverse_window_poses
 from gpa_adapt.recipe import Recipe, load_recipe, recipe_to_dict
 
-__all__ = ["GPAModule", "upsample_map"]
+__all__ = ["GPAModule", "downsample_window", "upsample_map"]
+
+
+def downsample_window(images: Tensor, intrinsics: Tensor, scale: int) -> tuple[Tensor, Tensor]:
+    """Windows ``(B, S, 3, H, W)`` and their K ``(B, 3, 3)`` area-downsampled by an integer ``scale``.
+
+    What the network sees when the loss runs at ``data.loss_scale`` times its input: the frames the
+    loader would have made at ``data.resize``, with K resized exactly. ``scale`` 1 returns the inputs.
+    """
+    if scale == 1:
+        return images, intrinsics
+    b, s, c, h, w = images.shape
+    if h % scale or w % scale:
+        raise DataError(f"data.loss_scale={scale} needs windows whose size is a multiple of it, got {h}x{w}")
+    net_hw = (h // scale, w // scale)
+    small = torch.nn.functional.interpolate(images.reshape(b * s, c, h, w).float(), size=net_hw, mode="area")
+    return small.reshape(b, s, c, *net_hw).to(images.dtype), resize_intrinsics(intrinsics, (h, w), net_hw)
 
 
 def upsample_map(values: Tensor, size: tuple[int, int]) -> Tensor:
@@ -206,24 +222,8 @@ class GPAModule(L.LightningModule):
         return self.loss_fn(loss_batch)
 
     def _network_input(self, images: Tensor, intrinsics: Tensor) -> tuple[Tensor, Tensor]:
-        """Windows ``(B, S, 3, H, W)`` at the loss size -> the network's input and its K.
-
-        With ``data.loss_scale`` s > 1 the loader delivers frames at s times ``data.resize``; the
-        network sees them area-downsampled (what the loader would have made at ``data.resize``).
-        """
-        scale = int(self.recipe.data.loss_scale)
-        if scale == 1:
-            return images, intrinsics
-        b, s, c, h, w = images.shape
-        if h % scale or w % scale:
-            raise DataError(
-                f"data.loss_scale={scale} needs windows whose size is a multiple of it, got {h}x{w}"
-            )
-        small = torch.nn.functional.interpolate(
-            images.reshape(b * s, c, h, w).float(), size=(h // scale, w // scale), mode="area"
-        )
-        net_hw = (h // scale, w // scale)
-        return small.reshape(b, s, c, *net_hw).to(images.dtype), resize_intrinsics(intrinsics, (h, w), net_hw)
+        """The network's input for windows at the loss size (:func:`downsample_window`)."""
+        return downsample_window(images, intrinsics, int(self.recipe.data.loss_scale))
 
     def _finite_everywhere(self, total: Tensor) -> bool:
         bad = (~torch.isfinite(total.detach())).float().reshape(1)
