@@ -87,16 +87,18 @@ _BLOCK_UNITS = ("aggregator.patch_embed.blocks.", "aggregator.frame_blocks.", "a
 
 @dataclass(frozen=True)
 class LossShape:
-    """What the loss's memory depends on, per window: the (target, source) ``pairs`` and the
-    ``group_cells`` of their per-target grouping (``PairSet.group_pairs.numel()``)."""
+    """What the loss's memory depends on, per window: the (target, source) ``pairs``, the
+    ``group_cells`` of their per-target grouping (``PairSet.group_pairs.numel()``) and the image
+    ``levels`` the reconstruction runs on (1 + ``loss.blur_sigmas``), each held for backward."""
 
     pairs: int
     group_cells: int
+    levels: int = 1
 
     @classmethod
-    def of(cls, pair_set: PairSet) -> LossShape:
+    def of(cls, pair_set: PairSet, levels: int = 1) -> LossShape:
         """From the loss's :class:`~gpa_adapt.losses.sampling.PairSet` of a window."""
-        return cls(pair_set.num_pairs, int(pair_set.group_pairs.numel()))
+        return cls(pair_set.num_pairs, int(pair_set.group_pairs.numel()), levels)
 
 
 @dataclass(frozen=True)
@@ -361,7 +363,7 @@ def plan_memory(
             breakdown[name] = dpt_activation_bytes(head, frames, grid, image_hw, name in trainable_units)
     first_pass = sum(v for k, v in breakdown.items() if k != "checkpoint recompute")
     if loss is not None:
-        breakdown["loss"] = loss_activation_bytes(
+        breakdown["loss"] = loss.levels * loss_activation_bytes(
             window, loss.pairs, loss.group_cells, loss_hw or image_hw, batch_size
         )
     held_in_backward = 0

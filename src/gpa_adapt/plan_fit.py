@@ -139,10 +139,11 @@ def _loss_shape(loss_json: str, window: int) -> LossShape:
     from gpa_adapt.losses import GPALoss
     from gpa_adapt.losses.sampling import sample_pairs
 
-    sampling = dict(GPALoss.from_config(json.loads(loss_json)).sampling)
+    loss = GPALoss.from_config(json.loads(loss_json))
+    sampling = dict(loss.sampling)
     if sampling.get("num_anchors") and not sampling.get("anchors"):
         sampling["num_anchors"] = min(int(sampling["num_anchors"]), window)
-    return LossShape.of(sample_pairs(window, **sampling))
+    return LossShape.of(sample_pairs(window, **sampling), levels=1 + len(loss.blur_sigmas))
 
 
 _HEIGHTS = (518, 392, 294, 224, 154)  # multiples of 14 at VGGT's width of 518

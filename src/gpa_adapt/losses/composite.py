@@ -27,6 +27,7 @@ from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from typing import Any
 
+import kornia
 import torch
 from torch import Tensor, nn
 
@@ -83,6 +84,12 @@ class GPALoss(nn.Module):
         pair_chunk: pairs per batched chunk of the photometric errors (None: sized to the CPU
             cache, one chunk on accelerators; 0: always one chunk). A speed / memory knob only:
             the result does not depend on it.
+        blur_sigmas: Gaussian blurs (standard deviations in pixels of the loss's images) at which the
+            reconstruction is also computed; the loss's reconstruction part is the mean over the
+            sharp images and every blurred copy (``[]``: the sharp images only, the paper's loss).
+            A blurred level's gradient reaches poses and depth that are several pixels wrong, where
+            the sharp SSIM+L1 is flat (the coarse levels of direct odometry); the sharp level keeps
+            the precision. Logged per level as ``recon_blur<sigma>``.
 
     Example:
         >>> loss = GPALoss.from_config({"aggregation": {"mode": "mean"}})  # doctest: +SKIP
@@ -98,6 +105,7 @@ class GPALoss(nn.Module):
         aggregation: Mapping[str, Any] | None = None,
         min_depth: float = 1e-3,
         pair_chunk: int | None = None,
+        blur_sigmas: Sequence[float] = (),
     ) -> None:
         super().__init__()
         defaults = default_loss_config()
@@ -112,6 +120,7 @@ class GPALoss(nn.Module):
         ):
             raise ConfigError(f"loss.pair_chunk must be a non-negative integer or null, got {pair_chunk!r}")
         self.pair_chunk = pair_chunk
+        self.blur_sigmas = _blur_sigmas(blur_sigmas)
 
         aggregation_name = aggregation.pop("name", "min_select")
         if get_loss_term(aggregation_name).kind != "aggregation":
@@ -216,7 +225,9 @@ class GPALoss(nn.Module):
 
         if cost is not None:
             recon_total, maps = self._reconstruction(ctx, cost, parts)
-            total = total + recon_total
+            total = total + (recon_total + self._blurred_reconstruction(data, pairs, parts)) / (
+                1 + len(self.blur_sigmas)
+            )
         else:
             ctx.target_valid = torch.zeros(
                 b, pairs.targets.numel(), h, w, dtype=torch.bool, device=zero.device
@@ -239,6 +250,22 @@ class GPALoss(nn.Module):
             total = total + weight * value
         parts["total"] = total
         return LossOutput(total=total, parts={k: v.detach() for k, v in parts.items()}, maps=maps)
+
+    def _blurred_reconstruction(self, data: LossBatch, pairs: PairSet, parts: dict[str, Tensor]) -> Tensor:
+        """Sum of the reconstruction part over the blurred copies of the images (0 without any)."""
+        total = data.images.new_zeros(())
+        b, s, c, h, w = data.images.shape
+        for sigma in self.blur_sigmas:
+            flat = data.images.reshape(b * s, c, h, w)
+            blurred = dataclasses.replace(data, images=gaussian_blur(flat, sigma).reshape(b, s, c, h, w))
+            level_parts: dict[str, Tensor] = {}
+            ctx, cost = self._per_pair_stage(blurred, pairs, level_parts)
+            if cost is None:
+                continue
+            recon, _ = self._reconstruction(ctx, cost, level_parts)
+            parts[f"recon_blur{sigma:g}"] = level_parts["recon"]
+            total = total + recon
+        return total
 
     def _pair_step(self, data: LossBatch, num_pairs: int) -> int:
         """Pairs per chunk of the per-pair stage: ``pair_chunk``, or on CPU about 8 MiB of warped
@@ -387,4 +414,31 @@ class GPALoss(nn.Module):
 
     def extra_repr(self) -> str:
         weights = ", ".join(f"{name}={weight:g}" for name, weight in self.weights.items())
-        return f"weights({weights}), sampling={self.sampling}"
+        blur = f", blur_sigmas={list(self.blur_sigmas)}" if self.blur_sigmas else ""
+        return f"weights({weights}), sampling={self.sampling}{blur}"
+
+
+def gaussian_blur(images: Tensor, sigma: float) -> Tensor:
+    """``images`` ``(N, C, H, W)`` smoothed by an isotropic Gaussian of ``sigma`` pixels (reflected
+    borders; the kernel spans 3 sigma each side, cut to what the image's size allows)."""
+    radius = min(math.ceil(3.0 * sigma), images.shape[-2] - 1, images.shape[-1] - 1)
+    size = 2 * max(radius, 1) + 1
+    return kornia.filters.gaussian_blur2d(images, (size, size), (sigma, sigma), border_type="reflect")
+
+
+def _blur_sigmas(value: Any) -> tuple[float, ...]:
+    value = plain_config(value)
+    if value is None:
+        return ()
+    if isinstance(value, str | bytes) or not isinstance(value, Sequence):
+        raise ConfigError(f"loss.blur_sigmas must be a list of positive numbers (pixels), got {value!r}")
+    sigmas = []
+    for item in value:
+        number = isinstance(item, int | float) and not isinstance(item, bool)
+        if not (number and math.isfinite(item) and item > 0):
+            raise ConfigError(
+                f"loss.blur_sigmas: {item!r} is not a positive number of pixels (list {list(value)!r});"
+                " the sharp images are always a level, so 0 is not needed"
+            )
+        sigmas.append(float(item))
+    return tuple(sigmas)

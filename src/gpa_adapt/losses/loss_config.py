@@ -2,8 +2,8 @@
 
 ``loss`` may be None (the paper's objective, :func:`default_loss_config`), a list of ``{name, weight,
 **options}`` (exactly these terms) or a mapping ``{terms, sampling, aggregation, min_depth,
-pair_chunk}`` merged over the defaults; ``terms`` itself comes as a list or a mapping. Everything here
-checks and reshapes configuration; nothing computes a loss.
+pair_chunk, blur_sigmas}`` merged over the defaults; ``terms`` itself comes as a list or a mapping.
+Everything here checks and reshapes configuration; nothing computes a loss.
 """
 
 from __future__ import annotations
@@ -30,7 +30,7 @@ __all__ = [
     "validate_sampling",
 ]
 
-TOP_LEVEL_KEYS = ("terms", "sampling", "aggregation", "min_depth", "pair_chunk")
+TOP_LEVEL_KEYS = ("terms", "sampling", "aggregation", "min_depth", "pair_chunk", "blur_sigmas")
 SAMPLING_KEYS = ("mode", "num_anchors", "lambda_rev", "max_sources", "anchors")
 
 
@@ -64,6 +64,7 @@ def default_loss_config() -> dict[str, Any]:
         "aggregation": {"name": "min_select", "mode": "min", "tau": 0.02},
         "min_depth": 1e-3,
         "pair_chunk": None,
+        "blur_sigmas": [],
     }
 
 
@@ -182,4 +183,5 @@ def loss_arguments(cfg: Any = None) -> dict[str, Any]:
         "aggregation": merged["aggregation"],
         "min_depth": merged["min_depth"],
         "pair_chunk": merged["pair_chunk"],
+        "blur_sigmas": merged["blur_sigmas"],
     }
