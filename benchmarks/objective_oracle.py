@@ -37,7 +37,7 @@ from adaptation_parts import TARGETS, Target, render, window_truth
 
 from gpa_adapt.adapt import GPAModule
 from gpa_adapt.geometry import se3_inverse, so3_exp
-from gpa_adapt.losses.composite import gaussian_blur
+from gpa_adapt.losses.blur import gaussian_blur
 from gpa_adapt.metrics import window_pose_errors
 
 WINDOW = 6

@@ -16,7 +16,7 @@ import torch
 
 from gpa_adapt.errors import ConfigError
 from gpa_adapt.losses import GPALoss
-from gpa_adapt.losses.composite import gaussian_blur
+from gpa_adapt.losses.blur import gaussian_blur
 from gpa_adapt.synth import render_sequence
 
 

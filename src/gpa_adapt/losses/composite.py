@@ -16,7 +16,10 @@ term ``λ_k · value_k`` (smoothness, pose auxiliaries, custom terms).
 
 The config forms (defaults, the list and mapping forms of ``terms``, merging over the defaults) live
 in :mod:`gpa_adapt.losses.loss_config`; this module is the pipeline (the chunked per-pair stage, the
-reconstruction with decay, selection, masks and confidence, the scalar terms).
+reconstruction with decay, selection, masks and confidence, the scalar terms, the blurred levels).
+
+Why this module is long: those stages are one forward over the loss's own state (its terms, pair
+cache and chunking); split into modules, each would reach into the others' private methods.
 """
 
 from __future__ import annotations
@@ -27,13 +30,13 @@ from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from typing import Any
 
-import kornia
 import torch
 from torch import Tensor, nn
 
 from gpa_adapt.errors import ConfigError
 from gpa_adapt.geometry.se3 import relative_pose
 from gpa_adapt.geometry.warp import ConcatenatedWarp, WarpResult, inverse_warp_pairs
+from gpa_adapt.losses.blur import blur_levels, gaussian_blur
 from gpa_adapt.losses.context import LossBatch, LossContext, as_loss_batch
 from gpa_adapt.losses.loss_config import (
     context_settings,
@@ -84,12 +87,9 @@ class GPALoss(nn.Module):
         pair_chunk: pairs per batched chunk of the photometric errors (None: sized to the CPU
             cache, one chunk on accelerators; 0: always one chunk). A speed / memory knob only:
             the result does not depend on it.
-        blur_sigmas: Gaussian blurs (standard deviations in pixels of the loss's images) at which the
-            reconstruction is also computed; the loss's reconstruction part is the mean over the
-            sharp images and every blurred copy (``[]``: the sharp images only, the paper's loss).
-            A blurred level's gradient reaches poses and depth that are several pixels wrong, where
-            the sharp SSIM+L1 is flat (the coarse levels of direct odometry); the sharp level keeps
-            the precision. Logged per level as ``recon_blur<sigma>``.
+        blur_sigmas: Gaussian blurs (pixels) at which the reconstruction is also computed, the
+            reconstruction part being the mean over the sharp and blurred levels (``[]``: the paper's
+            loss); see :mod:`gpa_adapt.losses.blur`. Logged per level as ``recon_blur<sigma>``.
 
     Example:
         >>> loss = GPALoss.from_config({"aggregation": {"mode": "mean"}})  # doctest: +SKIP
@@ -120,7 +120,7 @@ class GPALoss(nn.Module):
         ):
             raise ConfigError(f"loss.pair_chunk must be a non-negative integer or null, got {pair_chunk!r}")
         self.pair_chunk = pair_chunk
-        self.blur_sigmas = _blur_sigmas(blur_sigmas)
+        self.blur_sigmas = blur_levels(blur_sigmas)
 
         aggregation_name = aggregation.pop("name", "min_select")
         if get_loss_term(aggregation_name).kind != "aggregation":
@@ -416,29 +416,3 @@ class GPALoss(nn.Module):
         weights = ", ".join(f"{name}={weight:g}" for name, weight in self.weights.items())
         blur = f", blur_sigmas={list(self.blur_sigmas)}" if self.blur_sigmas else ""
         return f"weights({weights}), sampling={self.sampling}{blur}"
-
-
-def gaussian_blur(images: Tensor, sigma: float) -> Tensor:
-    """``images`` ``(N, C, H, W)`` smoothed by an isotropic Gaussian of ``sigma`` pixels (reflected
-    borders; the kernel spans 3 sigma each side, cut to what the image's size allows)."""
-    radius = min(math.ceil(3.0 * sigma), images.shape[-2] - 1, images.shape[-1] - 1)
-    size = 2 * max(radius, 1) + 1
-    return kornia.filters.gaussian_blur2d(images, (size, size), (sigma, sigma), border_type="reflect")
-
-
-def _blur_sigmas(value: Any) -> tuple[float, ...]:
-    value = plain_config(value)
-    if value is None:
-        return ()
-    if isinstance(value, str | bytes) or not isinstance(value, Sequence):
-        raise ConfigError(f"loss.blur_sigmas must be a list of positive numbers (pixels), got {value!r}")
-    sigmas = []
-    for item in value:
-        number = isinstance(item, int | float) and not isinstance(item, bool)
-        if not (number and math.isfinite(item) and item > 0):
-            raise ConfigError(
-                f"loss.blur_sigmas: {item!r} is not a positive number of pixels (list {list(value)!r});"
-                " the sharp images are always a level, so 0 is not needed"
-            )
-        sigmas.append(float(item))
-    return tuple(sigmas)
