@@ -36,7 +36,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 from adaptation_parts import TARGETS, Target, render, window_truth
 
 from gpa_adapt.adapt import GPAModule
-from gpa_adapt.geometry import se3_inverse, so3_exp
+from gpa_adapt.geometry import make_se3, se3_inverse, so3_exp
 from gpa_adapt.losses.blur import gaussian_blur
 from gpa_adapt.metrics import window_pose_errors
 
@@ -95,10 +95,8 @@ def descend(module: GPAModule, target: Target, start: int, stages: list[float], 
     translation = torch.zeros(WINDOW - 1, 3, requires_grad=True)
 
     def poses() -> torch.Tensor:
-        top = torch.cat(
-            [so3_exp(rotation) @ init[1:, :3, :3], (init[1:, :3, 3] + translation)[..., None]], -1
-        )
-        return torch.cat([init[:1], torch.cat([top, init[1:, 3:]], dim=-2)])[None]
+        rest = make_se3(so3_exp(rotation) @ init[1:, :3, :3], init[1:, :3, 3] + translation)
+        return torch.cat([init[:1], rest])[None]
 
     optimiser = torch.optim.Adam([rotation, translation], lr=lr)
     b, s, c, h, w = images.shape

@@ -254,14 +254,12 @@ class GPALoss(nn.Module):
     def _blurred_reconstruction(self, data: LossBatch, pairs: PairSet, parts: dict[str, Tensor]) -> Tensor:
         """Sum of the reconstruction part over the blurred copies of the images (0 without any)."""
         total = data.images.new_zeros(())
-        b, s, c, h, w = data.images.shape
+        flat = data.images.flatten(0, 1)
         for sigma in self.blur_sigmas:
-            flat = data.images.reshape(b * s, c, h, w)
-            blurred = dataclasses.replace(data, images=gaussian_blur(flat, sigma).reshape(b, s, c, h, w))
+            blurred = dataclasses.replace(data, images=gaussian_blur(flat, sigma).view_as(data.images))
             level_parts: dict[str, Tensor] = {}
             ctx, cost = self._per_pair_stage(blurred, pairs, level_parts)
-            if cost is None:
-                continue
+            assert cost is not None  # the same pixel terms gave the sharp level a cost
             recon, _ = self._reconstruction(ctx, cost, level_parts)
             parts[f"recon_blur{sigma:g}"] = level_parts["recon"]
             total = total + recon
