@@ -206,6 +206,8 @@ RECIPES_THAT_CANNOT_WORK = [
     ),
     ("tiny", "loss.terms.photo.ssim_weigth=0.5", "loss.terms.photo.ssim_weigth; did you mean 'ssim_weight'?"),
     ("tiny", "loss.sampling.num_anchor=2", "loss.sampling.num_anchor; did you mean 'num_anchors'?"),
+    ("tiny", "loss.blur_sigmas=[0]", "loss.blur_sigmas: 0 is not a positive number of pixels"),
+    ("tiny", "loss.blur_sigmas=2", "loss.blur_sigmas must be a list of positive numbers (pixels), got 2"),
     ("tiny", "eval.window=1", "eval.window=1"),
     (
         "tiny",
