@@ -121,7 +121,7 @@ def probe_error(path: Path = CURVE) -> tuple[int, float, float] | None:
     return int(last["step"]), float(last["flow_l1"]), float(last["flow_l1_prior"])
 
 
-def _pretrain_module():
+def pretrain_module():
     """``scripts/make_demo_checkpoint.py`` as a module (registered, as its dataclasses need)."""
     if "make_demo_checkpoint" in sys.modules:
         return sys.modules["make_demo_checkpoint"]
@@ -143,7 +143,7 @@ def readout_probe(
 ) -> list[dict[str, float]]:
     """Held-out flow L1 (patches) of a fresh linear and a fresh MLP probe trained ``steps`` steps on the
     frozen aggregator of ``state``, with the committed probe's; one row per ``report_every`` steps."""
-    pretrain = _pretrain_module()
+    pretrain = pretrain_module()
     saved = torch.load(state, map_location="cpu", weights_only=True)
     settings = pretrain.Settings(**saved["settings"])
     model = pretrain.build_vggt(pretrain.stand_in_config(settings))

@@ -1,0 +1,206 @@
+"""How precise must a stand-in's correspondence be for its per-window camera centres (issue 20)?
+
+The pre-training's flow probe (``scripts/make_demo_checkpoint.py``'s ``FlowProbe``: a linear layer on
+the aggregator's last patch tokens) says where each patch of frame i lands in frame 0. This benchmark
+turns those patch correspondences into poses with a classical solver and scores them like the
+pre-training's learning curve (its held-out clear turning windows, 6 frames, stride 3): the Sim(3)
+camera-centre error as a ratio to constant velocity's and the rotation error as a ratio to assuming
+no rotation. Per window, for frames 1..S-1, each valid patch's centre is back-projected with its mean
+ground-truth depth into frame i's camera, paired with its landing pixel in frame 0, and
+``cv2.solvePnPRansac`` gives frame i's camera-to-frame-0 pose. Rows:
+
+- the network's own camera head (what the stand-in predicts);
+- PnP on the flow probe's correspondences (what its aggregator knows about where patches land);
+- PnP on the exact patch-flow target (what patch-level correspondence can give at all);
+- PnP on the exact target plus Gaussian noise of a few sizes (the flow L1 a stand-in would need for a
+  given centre ratio).
+
+If the camera head and PnP on the probe agree, the head reads out what the aggregator holds, and the
+aggregator's correspondence, not the read-out, bounds the centres; the noise rows say how far.
+
+    python benchmarks/correspondence_pnp.py        # packaged width-48 file + its committed probe, ~40 s
+    python benchmarks/correspondence_pnp.py --network benchmarks/results/pretrain_w96/w96.safetensors \\
+        --probe benchmarks/results/pretrain_w96/flow_probe.safetensors
+"""
+
+from __future__ import annotations
+
+import argparse
+import statistics
+import sys
+from pathlib import Path
+
+import cv2
+import numpy as np
+import torch
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+
+from safetensors.torch import load_file
+from translation_signal import STATE, pretrain_module
+
+from gpa_adapt.backbone.loading import load_backbone
+from gpa_adapt.baselines import constant_velocity
+from gpa_adapt.geometry import make_se3, rotation_angle, se3_inverse
+from gpa_adapt.metrics import window_pose_errors
+from gpa_adapt.synth import render_sequence
+
+PACKAGED = Path(__file__).resolve().parents[1] / "src" / "gpa_adapt" / "assets" / "demo-clear.safetensors"
+NOISE_PX = (0.25, 0.5, 1.0, 2.0, 3.0)
+MAX_DEPTH = 80.0  # metres: patches farther away (distant facades, sky) are left out, as in pre-training
+
+
+def patch_correspondences(
+    flow: torch.Tensor, valid: torch.Tensor, depth: torch.Tensor, K: torch.Tensor, patch: int
+) -> list[tuple[np.ndarray, np.ndarray]]:
+    """Per frame ``i >= 1``: ``(X (N, 3), q (N, 2))``, patch centres of frame i back-projected with
+    their mean depth into frame i's camera and their landing pixels in frame 0.
+
+    ``flow (S, h, w, 2)`` displacement to frame 0 in patches, ``valid (S, h, w)``, ``depth (S, H, W)``
+    metric (0 = none), ``K (3, 3)`` in pixels of the ``(H, W)`` images."""
+    frames, rows, cols = valid.shape
+    depth = depth.double()[:, None]
+    count = torch.nn.functional.avg_pool2d((depth > 0).double(), patch)[:, 0]
+    mean_depth = (torch.nn.functional.avg_pool2d(depth, patch)[:, 0] / count.clamp_min(1e-9)).numpy()
+    r, c = np.meshgrid(np.arange(rows), np.arange(cols), indexing="ij")
+    centres = np.stack([(c + 0.5) * patch - 0.5, (r + 0.5) * patch - 0.5], -1).astype(np.float64)
+    inverse_K = np.linalg.inv(K.double().numpy())
+    keep = valid.numpy() & (count.numpy() >= 0.5) & (mean_depth < MAX_DEPTH)
+    flow = flow.double().numpy()
+    out = []
+    for i in range(1, frames):
+        pixels = centres[keep[i]]
+        rays = np.c_[pixels, np.ones(len(pixels))] @ inverse_K.T
+        out.append((rays * mean_depth[i][keep[i]][:, None], pixels + flow[i][keep[i]] * patch))
+    return out
+
+
+def solve_window(
+    flow: torch.Tensor,
+    valid: torch.Tensor,
+    depth: torch.Tensor,
+    K: torch.Tensor,
+    patch: int,
+    threshold_px: float = 3.0,
+) -> torch.Tensor | None:
+    """Camera-to-frame-0 poses ``(S, 4, 4)`` (frame 0 = identity) from patch correspondences by
+    RANSAC PnP (reprojection threshold in pixels); ``None`` when a frame has under 6 patches or no
+    solution."""
+    poses = [torch.eye(4, dtype=torch.float64)]
+    camera = K.double().numpy()
+    for points, pixels in patch_correspondences(flow, valid, depth, K, patch):
+        if len(points) < 6:
+            return None
+        found, rvec, tvec, _ = cv2.solvePnPRansac(
+            points, pixels, camera, None, reprojectionError=threshold_px, iterationsCount=200
+        )
+        if not found:
+            return None
+        rotation, _ = cv2.Rodrigues(rvec)
+        poses.append(make_se3(torch.from_numpy(rotation), torch.from_numpy(tvec[:, 0])))
+    return torch.stack(poses)
+
+
+def load_probe(path: Path, width: int) -> torch.nn.Linear:
+    """The flow probe's linear layer from a safetensors file or a pre-training state's ``flow_probe``."""
+    if path.suffix == ".safetensors":
+        weights = load_file(path)
+    else:
+        weights = torch.load(path, map_location="cpu", weights_only=True)["flow_probe"]
+    linear = torch.nn.Linear(2 * width, 2)
+    linear.load_state_dict({k.removeprefix("linear."): v.float() for k, v in weights.items()})
+    return linear
+
+
+def budget(network: Path, probe: Path, noise_px=NOISE_PX, threshold_px: float = 3.0) -> dict[str, float]:
+    """Mean centre error (m), rotation error (deg) and their ratios for every row of the module
+    docstring, over the pre-training's held-out learning-curve windows."""
+    pretrain = pretrain_module()
+    model = load_backbone(network, dtype=torch.float32, heads=("camera", "depth")).eval()
+    patch = model.config.aggregator.patch_size
+    tokens: list[torch.Tensor] = []
+    model.aggregator.register_forward_hook(lambda module, inputs, output: tokens.append(output[0][-1]))
+    linear = load_probe(probe, model.config.aggregator.embed_dim)
+    first = model.aggregator.patch_start_idx
+    rows: dict[str, list[float]] = {}
+
+    def add(name: str, poses: torch.Tensor | None, truth: torch.Tensor) -> None:
+        centre, rotation = window_pose_errors(poses, truth) if poses is not None else (float("nan"),) * 2
+        rows.setdefault(f"{name}_centre", []).append(centre)
+        rows.setdefault(f"{name}_rotation", []).append(rotation)
+
+    def flow_l1(flow: torch.Tensor, item: dict) -> float:
+        return float((flow - item["flow"]).abs().sum(-1)[1:][item["flow_valid"][1:]].mean() * patch)
+
+    for i, seed in enumerate(pretrain.CURVE_SEEDS):
+        route = ("junctions", "curves")[i % 2]
+        seq = render_sequence("clear", 60, size=pretrain.SIZE, seed=seed, route=route, stops=0)
+        for start in range(0, 60 - pretrain.CURVE_WINDOW + 1, 3):
+            idx = torch.arange(start, start + pretrain.CURVE_WINDOW)
+            images, depth, gt_poses = seq.images[idx], seq.depth[idx], seq.gt_poses[idx]
+            item = pretrain.window_targets(images, depth, gt_poses, seq.K, True, patch)
+            truth = se3_inverse(seq.gt_poses[idx[:1]].double()) @ seq.gt_poses[idx].double()
+            tokens.clear()
+            with torch.no_grad():
+                encoding = model(item["images"][None])["pose_enc"].float()
+                patches = tokens[-1][0, :, first:].float()
+                flow = linear(patches).reshape(len(idx), item["flow"].shape[1], -1, 2)
+            valid = item["flow_valid"]
+            add("network", pretrain.encoding_poses(encoding)[0], truth)
+            add("probe", solve_window(flow, valid, depth, seq.K, patch, threshold_px), truth)
+            add("exact", solve_window(item["flow"], valid, depth, seq.K, patch, threshold_px), truth)
+            rows.setdefault("probe_flow_l1", []).append(flow_l1(flow, item))
+            generator = torch.Generator().manual_seed(1000 * seed + start)
+            for sigma in noise_px:
+                noisy = item["flow"] + sigma / patch * torch.randn(item["flow"].shape, generator=generator)
+                add(f"noise{sigma}", solve_window(noisy, valid, depth, seq.K, patch, threshold_px), truth)
+                rows.setdefault(f"noise{sigma}_flow_l1", []).append(flow_l1(noisy, item))
+            cv = torch.from_numpy(constant_velocity(len(idx)))
+            rows.setdefault("cv_centre", []).append(window_pose_errors(cv, truth)[0])
+            turned = torch.rad2deg(rotation_angle(truth[1:, :3, :3]))
+            rows.setdefault("no_rotation", []).append(float(turned.mean()))
+    mean = {k: statistics.fmean(v) for k, v in rows.items()}
+    for name in ["network", "probe", "exact", *(f"noise{s}" for s in noise_px)]:
+        mean[f"{name}_centre_ratio"] = mean[f"{name}_centre"] / mean["cv_centre"]
+        mean[f"{name}_rotation_ratio"] = mean[f"{name}_rotation"] / mean["no_rotation"]
+    mean["windows"] = len(rows["cv_centre"])
+    return mean
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--network", type=Path, default=PACKAGED, help="packaged stand-in (safetensors)")
+    parser.add_argument("--probe", type=Path, default=STATE, help="its flow probe: safetensors or a state.pt")
+    parser.add_argument("--threshold", type=float, default=3.0, help="RANSAC reprojection threshold (px)")
+    parser.add_argument("--threads", type=int, default=1)
+    args = parser.parse_args(argv)
+    torch.set_num_threads(args.threads)
+    cv2.setNumThreads(1)
+    cv2.setRNGSeed(0)
+    for path in (args.network, args.probe):
+        if not path.is_file():
+            parser.error(f"no such file: {path}")
+    m = budget(args.network, args.probe, threshold_px=args.threshold)
+    print(f"{args.network.name} + probe {args.probe.name}: {m['windows']} held-out windows")
+    columns = ("poses from", "flow L1 (px)", "centres (m)", "/ constant velocity")
+    columns += ("rotation (deg)", "/ no rotation")
+    print("| " + " | ".join(columns) + " |")
+    print("|---|---|---|---|---|---|")
+
+    def line(label: str, name: str, l1: str) -> None:
+        print(
+            f"| {label} | {l1} | {m[f'{name}_centre']:.4f} | {m[f'{name}_centre_ratio']:.2f} | "
+            f"{m[f'{name}_rotation']:.3f} | {m[f'{name}_rotation_ratio']:.3f} |"
+        )
+
+    line("camera head", "network", "-")
+    line("PnP on the flow probe", "probe", f"{m['probe_flow_l1']:.2f}")
+    line("PnP on the exact patch flow", "exact", "0")
+    for sigma in NOISE_PX:
+        line(f"PnP on exact + N(0, {sigma} px)", f"noise{sigma}", f"{m[f'noise{sigma}_flow_l1']:.2f}")
+    print(f"constant velocity centres {m['cv_centre']:.4f} m; no rotation {m['no_rotation']:.3f} deg")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
