@@ -565,12 +565,15 @@ def train(
     sitting_steps: int | None = None,
     render_workers: int = 1,
     schedule_steps: int | None = None,
+    sequences: int | None = None,
 ) -> tuple[torch.nn.Module, bool]:
     """Pre-train (or continue) for this sitting (``minutes`` of wall clock or ``sitting_steps``
     steps, whichever ends first); returns ``(model in eval mode, schedule finished)``.
 
     ``schedule_steps`` on a resumed run re-targets its schedule (the cosine continues from the
-    current step towards the new end), e.g. to finish a long CPU run sooner."""
+    current step towards the new end), e.g. to finish a long CPU run sooner. ``sequences`` on a
+    resumed run changes how many training streets are rendered (the first ones are the same
+    streets as before): the network and optimiser continue on a larger (or smaller) set."""
     state = TrainState(state_dir)
     saved = state.load() if resume else None
     if saved is not None:
@@ -582,6 +585,9 @@ def train(
                     f"{saved['step']}; a resumed schedule must end later than that"
                 )
             settings = dataclasses.replace(settings, steps=schedule_steps)
+        if sequences is not None and sequences != settings.sequences:
+            print(f"training streets: {settings.sequences} -> {sequences}", flush=True)
+            settings = dataclasses.replace(settings, sequences=sequences)
     device = torch.device(settings.device)
     torch.manual_seed(settings.seed)
     generator = torch.Generator().manual_seed(settings.seed)
@@ -716,7 +722,11 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
     add("--resume", action="store_true", help="continue the run saved in --state")
     add("--save-minutes", type=float, default=5.0, help="save the state this often (default 5)")
     add("--eval-every", type=int, default=500, help="learning-curve row every N steps (default 500)")
-    add("--sequences", type=int, default=defaults.sequences, help="clear sequences to render")
+    add(
+        "--sequences",
+        type=int,
+        help=f"clear sequences to render (default {defaults.sequences}; with --resume: more or fewer)",
+    )
     add("--frames", type=int, default=defaults.frames, help="frames per sequence")
     add("--batch", type=int, default=defaults.batch, help="windows per step")
     add("--lr", type=float, default=defaults.lr, help="peak learning rate")
@@ -764,8 +774,13 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
     if args.resume and args.state is None:
         parser.error("--resume needs --state DIR")
     args.schedule_steps = steps_given if args.resume else None
+    args.resume_sequences = args.sequences if args.resume else None
     if args.steps is None:
         args.steps = defaults.steps
+    if args.sequences is None:
+        args.sequences = defaults.sequences
+    if args.sequences < 1:
+        parser.error(f"--sequences {args.sequences}: expected at least 1 training street")
     return args
 
 
@@ -785,6 +800,7 @@ def main(argv: list[str] | None = None) -> Path | None:
             save_minutes=args.save_minutes,
             render_workers=args.render_workers,
             schedule_steps=args.schedule_steps,
+            sequences=args.resume_sequences,
         )
     except ResumeError as error:
         raise SystemExit(f"make_demo_checkpoint.py: {error}") from None

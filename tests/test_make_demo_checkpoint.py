@@ -192,3 +192,27 @@ def test_resume_with_steps_retargets_the_schedule(script, tmp_path, monkeypatch)
     with pytest.raises(SystemExit, match=f"--resume: no saved state at {empty / 'state.pt'}"):
         script.main(["--state", str(empty), "--resume", *threads])
     assert not empty.exists()  # nothing written for a run that cannot resume
+
+
+def test_resume_with_sequences_renders_more_streets(script, tmp_path, monkeypatch):
+    """--resume --sequences N: the saved run continues on N training streets, the first ones the same."""
+    monkeypatch.setattr(script, "CURVE_SEEDS", (9101,))
+    rendered = []
+    render = script.render_training_set
+
+    def counted(count, *args, **kwargs):
+        rendered.append(count)
+        return render(count, *args, **kwargs)
+
+    monkeypatch.setattr(script, "render_training_set", counted)
+    settings = script.Settings(steps=10, sequences=1, frames=10, batch=1, max_window=3)
+    quick = {"sitting_steps": 1, "eval_every": 100, "curve_frames": 10}
+    script.train(settings, tmp_path, **quick)
+    script.train(settings, tmp_path, resume=True, sequences=2, **quick)
+    saved = torch.load(tmp_path / "state.pt", weights_only=True)
+    assert rendered == [1, 2] and saved["step"] == 2 and saved["settings"]["sequences"] == 2
+    args = script.parse_args(["--state", str(tmp_path), "--resume"])
+    assert args.resume_sequences is None and args.sequences == script.Settings().sequences
+    assert script.parse_args(["--state", str(tmp_path), "--resume", "--sequences", "5"]).resume_sequences == 5
+    with pytest.raises(SystemExit):
+        script.parse_args(["--sequences", "0"])
