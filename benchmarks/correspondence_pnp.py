@@ -15,6 +15,10 @@ ground-truth depth into frame i's camera, paired with its landing pixel in frame
 - PnP on the exact target plus Gaussian noise of a few sizes (the flow L1 a stand-in would need for a
   given centre ratio).
 
+Last, the probe's flow L1 on windows of the first training streets (``--train-streets``; the
+pre-training's seed 0 renders them) next to the held-out windows': how much of its error is
+generalisation rather than capacity.
+
 If the camera head and PnP on the probe agree, the head reads out what the aggregator holds, and the
 aggregator's correspondence, not the read-out, bounds the centres; the noise rows say how far.
 
@@ -112,54 +116,104 @@ def load_probe(path: Path, width: int) -> torch.nn.Linear:
     return linear
 
 
-def budget(network: Path, probe: Path, noise_px=NOISE_PX, threshold_px: float = 3.0) -> dict[str, float]:
-    """Mean centre error (m), rotation error (deg) and their ratios for every row of the module
-    docstring, over the pre-training's held-out learning-curve windows."""
+class StandIn:
+    """A packaged stand-in with its flow probe: ``predict(images (1, S, 3, H, W))`` gives the camera
+    head's ``pose_enc (1, S, 9)`` and the probe's ``flow (S, h, w, 2)`` (patches) from one pass."""
+
+    def __init__(self, network: Path, probe: Path) -> None:
+        self.model = load_backbone(network, dtype=torch.float32, heads=("camera", "depth")).eval()
+        self.patch = self.model.config.aggregator.patch_size
+        self.linear = load_probe(probe, self.model.config.aggregator.embed_dim)
+        self._tokens: list[torch.Tensor] = []
+        self.model.aggregator.register_forward_hook(lambda m, i, output: self._tokens.append(output[0][-1]))
+
+    @torch.no_grad()
+    def predict(self, images: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        self._tokens.clear()
+        encoding = self.model(images)["pose_enc"].float()
+        patches = self._tokens[-1][0, :, self.model.aggregator.patch_start_idx :].float()
+        rows = images.shape[-2] // self.patch
+        return encoding, self.linear(patches).reshape(images.shape[1], rows, -1, 2)
+
+
+def flow_errors(flow: torch.Tensor, item: dict[str, torch.Tensor], patch: int) -> torch.Tensor:
+    """L1 flow errors (px) of every valid patch of frames 1.. against the window's exact target."""
+    return (flow - item["flow"]).abs().sum(-1)[1:][item["flow_valid"][1:]] * patch
+
+
+def windows(seq, patch: int, window: int = 6, stride: int = 3):
+    """``(item, truth)`` per window of ``seq``: the pre-training's targets and camera-to-frame-0 poses."""
     pretrain = pretrain_module()
-    model = load_backbone(network, dtype=torch.float32, heads=("camera", "depth")).eval()
-    patch = model.config.aggregator.patch_size
-    tokens: list[torch.Tensor] = []
-    model.aggregator.register_forward_hook(lambda module, inputs, output: tokens.append(output[0][-1]))
-    linear = load_probe(probe, model.config.aggregator.embed_dim)
-    first = model.aggregator.patch_start_idx
+    for start in range(0, len(seq.images) - window + 1, stride):
+        idx = torch.arange(start, start + window)
+        images, depth, gt_poses = seq.images[idx].float(), seq.depth[idx], seq.gt_poses[idx]
+        item = pretrain.window_targets(images, depth, gt_poses, seq.K, True, patch)
+        item["metric_depth"] = depth
+        yield item, se3_inverse(gt_poses[:1].double()) @ gt_poses.double()
+
+
+def training_streets(stand_in: StandIn, streets: int, threshold_px: float = 3.0) -> dict[str, float]:
+    """The probe's flow L1 (px) and the camera head's and PnP-on-the-probe's centre ratios on windows
+    of the first ``streets`` streets the pre-training rendered (seed 0): next to the held-out values
+    they say how much of the error is generalisation rather than capacity."""
+    pretrain = pretrain_module()
+    errors, centres = [], {"network": [], "probe": [], "cv": []}
+    for seq in pretrain.render_training_set(streets, 60, seed=100):
+        for item, truth in windows(seq, stand_in.patch):
+            encoding, flow = stand_in.predict(item["images"][None])
+            errors.append(flow_errors(flow, item, stand_in.patch))
+            solved = solve_window(
+                flow, item["flow_valid"], item["metric_depth"], seq.K, stand_in.patch, threshold_px
+            )
+            centres["network"].append(window_pose_errors(pretrain.encoding_poses(encoding)[0], truth)[0])
+            centres["probe"].append(
+                window_pose_errors(solved, truth)[0] if solved is not None else float("nan")
+            )
+            centres["cv"].append(
+                window_pose_errors(torch.from_numpy(constant_velocity(len(truth))), truth)[0]
+            )
+    cv = statistics.fmean(centres["cv"])
+    return {
+        "flow_l1": float(torch.cat(errors).mean()),
+        "network_centre_ratio": statistics.fmean(centres["network"]) / cv,
+        "probe_centre_ratio": statistics.fmean(centres["probe"]) / cv,
+    }
+
+
+def budget(stand_in: StandIn, noise_px=NOISE_PX, threshold_px: float = 3.0) -> dict[str, float]:
+    """Mean centre error (m), rotation error (deg) and their ratios for every row of the module
+    docstring, over the pre-training's held-out learning-curve windows; flow L1s in px."""
+    pretrain = pretrain_module()
+    patch = stand_in.patch
     rows: dict[str, list[float]] = {}
+    flows: dict[str, list[torch.Tensor]] = {}
 
     def add(name: str, poses: torch.Tensor | None, truth: torch.Tensor) -> None:
         centre, rotation = window_pose_errors(poses, truth) if poses is not None else (float("nan"),) * 2
         rows.setdefault(f"{name}_centre", []).append(centre)
         rows.setdefault(f"{name}_rotation", []).append(rotation)
 
-    def flow_l1(flow: torch.Tensor, item: dict) -> float:
-        return float((flow - item["flow"]).abs().sum(-1)[1:][item["flow_valid"][1:]].mean() * patch)
-
     for i, seed in enumerate(pretrain.CURVE_SEEDS):
         route = ("junctions", "curves")[i % 2]
         seq = render_sequence("clear", 60, size=pretrain.SIZE, seed=seed, route=route, stops=0)
-        for start in range(0, 60 - pretrain.CURVE_WINDOW + 1, 3):
-            idx = torch.arange(start, start + pretrain.CURVE_WINDOW)
-            images, depth, gt_poses = seq.images[idx], seq.depth[idx], seq.gt_poses[idx]
-            item = pretrain.window_targets(images, depth, gt_poses, seq.K, True, patch)
-            truth = se3_inverse(seq.gt_poses[idx[:1]].double()) @ seq.gt_poses[idx].double()
-            tokens.clear()
-            with torch.no_grad():
-                encoding = model(item["images"][None])["pose_enc"].float()
-                patches = tokens[-1][0, :, first:].float()
-                flow = linear(patches).reshape(len(idx), item["flow"].shape[1], -1, 2)
-            valid = item["flow_valid"]
+        for item, truth in windows(seq, patch, pretrain.CURVE_WINDOW):
+            encoding, flow = stand_in.predict(item["images"][None])
+            depth, valid = item["metric_depth"], item["flow_valid"]
             add("network", pretrain.encoding_poses(encoding)[0], truth)
             add("probe", solve_window(flow, valid, depth, seq.K, patch, threshold_px), truth)
             add("exact", solve_window(item["flow"], valid, depth, seq.K, patch, threshold_px), truth)
-            rows.setdefault("probe_flow_l1", []).append(flow_l1(flow, item))
-            generator = torch.Generator().manual_seed(1000 * seed + start)
+            flows.setdefault("probe", []).append(flow_errors(flow, item, patch))
+            generator = torch.Generator().manual_seed(1000 * seed + len(rows["exact_centre"]))
             for sigma in noise_px:
                 noisy = item["flow"] + sigma / patch * torch.randn(item["flow"].shape, generator=generator)
                 add(f"noise{sigma}", solve_window(noisy, valid, depth, seq.K, patch, threshold_px), truth)
-                rows.setdefault(f"noise{sigma}_flow_l1", []).append(flow_l1(noisy, item))
-            cv = torch.from_numpy(constant_velocity(len(idx)))
+                flows.setdefault(f"noise{sigma}", []).append(flow_errors(noisy, item, patch))
+            cv = torch.from_numpy(constant_velocity(len(truth)))
             rows.setdefault("cv_centre", []).append(window_pose_errors(cv, truth)[0])
             turned = torch.rad2deg(rotation_angle(truth[1:, :3, :3]))
             rows.setdefault("no_rotation", []).append(float(turned.mean()))
     mean = {k: statistics.fmean(v) for k, v in rows.items()}
+    mean.update({f"{k}_flow_l1": float(torch.cat(v).mean()) for k, v in flows.items()})
     for name in ["network", "probe", "exact", *(f"noise{s}" for s in noise_px)]:
         mean[f"{name}_centre_ratio"] = mean[f"{name}_centre"] / mean["cv_centre"]
         mean[f"{name}_rotation_ratio"] = mean[f"{name}_rotation"] / mean["no_rotation"]
@@ -172,6 +226,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--network", type=Path, default=PACKAGED, help="packaged stand-in (safetensors)")
     parser.add_argument("--probe", type=Path, default=STATE, help="its flow probe: safetensors or a state.pt")
     parser.add_argument("--threshold", type=float, default=3.0, help="RANSAC reprojection threshold (px)")
+    parser.add_argument("--train-streets", type=int, default=12, help="also the probe on N training streets")
     parser.add_argument("--threads", type=int, default=1)
     args = parser.parse_args(argv)
     torch.set_num_threads(args.threads)
@@ -180,7 +235,8 @@ def main(argv: list[str] | None = None) -> int:
     for path in (args.network, args.probe):
         if not path.is_file():
             parser.error(f"no such file: {path}")
-    m = budget(args.network, args.probe, threshold_px=args.threshold)
+    stand_in = StandIn(args.network, args.probe)
+    m = budget(stand_in, threshold_px=args.threshold)
     print(f"{args.network.name} + probe {args.probe.name}: {m['windows']} held-out windows")
     columns = ("poses from", "flow L1 (px)", "centres (m)", "/ constant velocity")
     columns += ("rotation (deg)", "/ no rotation")
@@ -199,6 +255,14 @@ def main(argv: list[str] | None = None) -> int:
     for sigma in NOISE_PX:
         line(f"PnP on exact + N(0, {sigma} px)", f"noise{sigma}", f"{m[f'noise{sigma}_flow_l1']:.2f}")
     print(f"constant velocity centres {m['cv_centre']:.4f} m; no rotation {m['no_rotation']:.3f} deg")
+    if args.train_streets:
+        trained = training_streets(stand_in, args.train_streets, args.threshold)
+        print(
+            f"first {args.train_streets} training streets: flow probe L1 {trained['flow_l1']:.2f} px "
+            f"(held out {m['probe_flow_l1']:.2f}), centres / constant velocity: camera head "
+            f"{trained['network_centre_ratio']:.2f} (held out {m['network_centre_ratio']:.2f}), "
+            f"PnP on the probe {trained['probe_centre_ratio']:.2f} (held out {m['probe_centre_ratio']:.2f})"
+        )
     return 0
 
 
