@@ -22,7 +22,7 @@ generalisation rather than capacity.
 If the camera head and PnP on the probe agree, the head reads out what the aggregator holds, and the
 aggregator's correspondence, not the read-out, bounds the centres; the noise rows say how far.
 
-    python benchmarks/correspondence_pnp.py        # packaged width-48 file + its committed probe, ~40 s
+    python benchmarks/correspondence_pnp.py        # packaged file + its run's probe, ~75 s
     python benchmarks/correspondence_pnp.py --network benchmarks/results/pretrain_w96/w96.safetensors \\
         --probe benchmarks/results/pretrain_w96/flow_probe.safetensors
 """
@@ -41,7 +41,7 @@ import torch
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 from safetensors.torch import load_file
-from translation_signal import STATE, pretrain_module
+from translation_signal import pretrain_module
 
 from gpa_adapt.backbone.loading import load_backbone
 from gpa_adapt.baselines import constant_velocity
@@ -49,7 +49,9 @@ from gpa_adapt.geometry import make_se3, rotation_angle, se3_inverse
 from gpa_adapt.metrics import window_pose_errors
 from gpa_adapt.synth import render_sequence
 
-PACKAGED = Path(__file__).resolve().parents[1] / "src" / "gpa_adapt" / "assets" / "demo-clear.safetensors"
+ROOT = Path(__file__).resolve().parents[1]
+PACKAGED = ROOT / "src" / "gpa_adapt" / "assets" / "demo-clear.safetensors"
+PACKAGED_STATE = ROOT / "benchmarks" / "results" / "pretrain_streets" / "state.pt"  # its run, probe included
 NOISE_PX = (0.25, 0.5, 1.0, 2.0, 3.0)
 MAX_DEPTH = 80.0  # metres: patches farther away (distant facades, sky) are left out, as in pre-training
 
@@ -224,7 +226,9 @@ def budget(stand_in: StandIn, noise_px=NOISE_PX, threshold_px: float = 3.0) -> d
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--network", type=Path, default=PACKAGED, help="packaged stand-in (safetensors)")
-    parser.add_argument("--probe", type=Path, default=STATE, help="its flow probe: safetensors or a state.pt")
+    parser.add_argument(
+        "--probe", type=Path, default=PACKAGED_STATE, help="its flow probe: safetensors or a state.pt"
+    )
     parser.add_argument("--threshold", type=float, default=3.0, help="RANSAC reprojection threshold (px)")
     parser.add_argument("--train-streets", type=int, default=12, help="also the probe on N training streets")
     parser.add_argument("--threads", type=int, default=1)
