@@ -412,14 +412,14 @@ def test_file_size_limit_during_a_checkpoint_write_keeps_the_earlier_checkpoint(
         preexec_fn=_limit_file_size(len(before) // 2),
     )
     assert limited.returncode == 1, limited.stderr[-3000:]
-    one_line(limited.stderr, f"cannot write {last.parent}", "File too large", "was not written")
+    one_line(limited.stderr, f"cannot write {last.parent}", "File too large", "last.ckpt is unchanged")
     assert last.read_bytes() == before and partials(out) == [] and not (out / LOCK_NAME).exists()
 
 
 @pytest.mark.slow
 def test_two_concurrent_fits_into_one_folder(tmp_path):
     out = tmp_path / "run"
-    argv = [*CLI, "fit", "--recipe", "tiny", "--out", str(out), "trainer.max_steps=12"]
+    argv = [*CLI, "fit", "--recipe", "tiny", "--out", str(out), "trainer.max_steps=200"]
     first = subprocess.Popen(argv, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     _wait_for(out / LOCK_NAME, first)
     second = subprocess.run(argv, capture_output=True, text=True, timeout=300)
@@ -429,7 +429,7 @@ def test_two_concurrent_fits_into_one_folder(tmp_path):
     one_line(second.stderr, f"run folder {out} is in use", f"PID {first.pid}")
     assert sorted(p.name for p in (out / "checkpoints").iterdir()) == ["last.ckpt"]
     summary = json.loads((out / "summary.json").read_text())
-    assert summary["global_step"] == 12
+    assert summary["global_step"] == 200
 
 
 @pytest.mark.slow

@@ -182,6 +182,7 @@ def _check_run_dir(run_dir: Path, resume: bool, ckpt_path: str | None) -> None:
     if resume and not last.is_file():
         raise ConfigError(f"--resume: no checkpoint {last} to resume from")
     if not resume and ckpt_path is None and last.is_file() and is_rank_zero():
+        RunFolderLock(run_dir).check_free()  # a live fit writing there is the better message
         raise ConfigError(f"run folder {run_dir} already has {last}; pass --resume or choose another --out")
     if run_dir.exists() and not run_dir.is_dir():
         raise ConfigError(f"run folder {run_dir} exists and is not a folder")

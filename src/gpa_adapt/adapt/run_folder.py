@@ -56,6 +56,28 @@ class RunFolderLock:
             owner = {"pid": text[:20]}
         return owner if isinstance(owner, dict) else {}
 
+    def check_free(self) -> None:
+        """Raise :class:`ConfigError` naming the owner if a live process holds the lock; creates nothing."""
+        try:
+            fd = os.open(self.path, os.O_RDWR | getattr(os, "O_CLOEXEC", 0))
+        except OSError:
+            return  # no lock file (or none we may open): nobody to report
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            raise self._in_use(fd) from None
+        else:
+            fcntl.flock(fd, fcntl.LOCK_UN)
+        finally:
+            os.close(fd)
+
+    def _in_use(self, fd: int) -> ConfigError:
+        owner = self._read_owner(fd)
+        return ConfigError(
+            f"run folder {self.run_dir} is in use by another gpa-adapt fit ({_describe(owner)}; "
+            f"lock file {self.path}); wait for it to finish or choose another --out"
+        )
+
     def acquire(self) -> RunFolderLock:
         """Take the lock or raise :class:`ConfigError` naming the process that holds it."""
         try:
@@ -70,12 +92,9 @@ class RunFolderLock:
             try:
                 fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
             except BlockingIOError:
-                owner = self._read_owner(fd)
+                error = self._in_use(fd)
                 os.close(fd)
-                raise ConfigError(
-                    f"run folder {self.run_dir} is in use by another gpa-adapt fit ({_describe(owner)}; "
-                    f"lock file {self.path}); wait for it to finish or choose another --out"
-                ) from None
+                raise error from None
             try:
                 same = os.fstat(fd).st_ino == os.stat(self.path).st_ino
             except FileNotFoundError:
