@@ -41,11 +41,11 @@ import torch
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 from safetensors.torch import load_file
-from translation_signal import pretrain_module
+from translation_signal import patch_mean, pretrain_module
 
 from gpa_adapt.backbone.loading import load_backbone
 from gpa_adapt.baselines import constant_velocity
-from gpa_adapt.geometry import make_se3, rotation_angle, se3_inverse
+from gpa_adapt.geometry import make_se3, pixel_grid, rotation_angle, se3_inverse
 from gpa_adapt.metrics import window_pose_errors
 from gpa_adapt.synth import render_sequence
 
@@ -56,49 +56,47 @@ NOISE_PX = (0.25, 0.5, 1.0, 2.0, 3.0)
 MAX_DEPTH = 80.0  # metres: patches farther away (distant facades, sky) are left out, as in pre-training
 
 
-def patch_correspondences(
-    flow: torch.Tensor, valid: torch.Tensor, depth: torch.Tensor, K: torch.Tensor, patch: int
-) -> list[tuple[np.ndarray, np.ndarray]]:
-    """Per frame ``i >= 1``: ``(X (N, 3), q (N, 2))``, patch centres of frame i back-projected with
-    their mean depth into frame i's camera and their landing pixels in frame 0.
+def patch_points(
+    valid: torch.Tensor, depth: torch.Tensor, K: torch.Tensor, patch: int
+) -> list[tuple[np.ndarray, np.ndarray, np.ndarray]]:
+    """Per frame ``i >= 1``: ``(X (N, 3), centres (N, 2), keep (h, w))``, the kept patches' centres
+    back-projected with their mean depth into frame i's camera, the centres in pixels and which patches
+    were kept (valid, at least half of the pixels with depth, nearer than :data:`MAX_DEPTH`). Computed
+    once per window; :func:`solve_window` pairs them with any flow.
 
-    ``flow (S, h, w, 2)`` displacement to frame 0 in patches, ``valid (S, h, w)``, ``depth (S, H, W)``
-    metric (0 = none), ``K (3, 3)`` in pixels of the ``(H, W)`` images."""
-    frames, rows, cols = valid.shape
-    depth = depth.double()[:, None]
-    count = torch.nn.functional.avg_pool2d((depth > 0).double(), patch)[:, 0]
-    mean_depth = (torch.nn.functional.avg_pool2d(depth, patch)[:, 0] / count.clamp_min(1e-9)).numpy()
-    r, c = np.meshgrid(np.arange(rows), np.arange(cols), indexing="ij")
-    centres = np.stack([(c + 0.5) * patch - 0.5, (r + 0.5) * patch - 0.5], -1).astype(np.float64)
+    ``valid (S, h, w)``, ``depth (S, H, W)`` metric (0 = none), ``K (3, 3)`` in pixels of ``(H, W)``."""
+    mean_depth, enough = patch_mean(depth.double(), depth > 0, patch)
+    pixels = pixel_grid(*depth.shape[-2:], dtype=torch.float64).permute(2, 0, 1)
+    centres = torch.nn.functional.avg_pool2d(pixels, patch).permute(1, 2, 0).numpy()
     inverse_K = np.linalg.inv(K.double().numpy())
-    keep = valid.numpy() & (count.numpy() >= 0.5) & (mean_depth < MAX_DEPTH)
-    flow = flow.double().numpy()
+    keep = (valid & enough & (mean_depth < MAX_DEPTH)).numpy()
     out = []
-    for i in range(1, frames):
-        pixels = centres[keep[i]]
-        rays = np.c_[pixels, np.ones(len(pixels))] @ inverse_K.T
-        out.append((rays * mean_depth[i][keep[i]][:, None], pixels + flow[i][keep[i]] * patch))
+    for i in range(1, len(valid)):
+        kept = centres[keep[i]]
+        rays = np.c_[kept, np.ones(len(kept))] @ inverse_K.T
+        out.append((rays * mean_depth[i].numpy()[keep[i]][:, None], kept, keep[i]))
     return out
 
 
 def solve_window(
     flow: torch.Tensor,
-    valid: torch.Tensor,
-    depth: torch.Tensor,
+    points: list[tuple[np.ndarray, np.ndarray, np.ndarray]],
     K: torch.Tensor,
     patch: int,
     threshold_px: float = 3.0,
 ) -> torch.Tensor | None:
-    """Camera-to-frame-0 poses ``(S, 4, 4)`` (frame 0 = identity) from patch correspondences by
-    RANSAC PnP (reprojection threshold in pixels); ``None`` when a frame has under 6 patches or no
-    solution."""
+    """Camera-to-frame-0 poses ``(S, 4, 4)`` (frame 0 = identity) by RANSAC PnP from
+    :func:`patch_points` and their landing pixels in frame 0 (``flow (S, h, w, 2)``, in patches;
+    reprojection threshold in pixels); ``None`` when a frame has under 6 patches or no solution."""
     poses = [torch.eye(4, dtype=torch.float64)]
     camera = K.double().numpy()
-    for points, pixels in patch_correspondences(flow, valid, depth, K, patch):
-        if len(points) < 6:
+    flow = flow.double().numpy()
+    for i, (X, centres, keep) in enumerate(points, start=1):
+        if len(X) < 6:
             return None
+        landing = centres + flow[i][keep] * patch
         found, rvec, tvec, _ = cv2.solvePnPRansac(
-            points, pixels, camera, None, reprojectionError=threshold_px, iterationsCount=200
+            X, landing, camera, None, reprojectionError=threshold_px, iterationsCount=200
         )
         if not found:
             return None
@@ -144,47 +142,23 @@ def flow_errors(flow: torch.Tensor, item: dict[str, torch.Tensor], patch: int) -
 
 
 def windows(seq, patch: int, window: int = 6, stride: int = 3):
-    """``(item, truth)`` per window of ``seq``: the pre-training's targets and camera-to-frame-0 poses."""
+    """``(item, truth)`` per window of ``seq``: the pre-training's targets (plus the window's
+    :func:`patch_points` as ``points``) and camera-to-frame-0 poses."""
     pretrain = pretrain_module()
     for start in range(0, len(seq.images) - window + 1, stride):
         idx = torch.arange(start, start + window)
         images, depth, gt_poses = seq.images[idx].float(), seq.depth[idx], seq.gt_poses[idx]
         item = pretrain.window_targets(images, depth, gt_poses, seq.K, True, patch)
-        item["metric_depth"] = depth
+        item["points"] = patch_points(item["flow_valid"], depth, seq.K, patch)
         yield item, se3_inverse(gt_poses[:1].double()) @ gt_poses.double()
 
 
-def training_streets(stand_in: StandIn, streets: int, threshold_px: float = 3.0) -> dict[str, float]:
-    """The probe's flow L1 (px) and the camera head's and PnP-on-the-probe's centre ratios on windows
-    of the first ``streets`` streets the pre-training rendered (seed 0): next to the held-out values
-    they say how much of the error is generalisation rather than capacity."""
-    pretrain = pretrain_module()
-    errors, centres = [], {"network": [], "probe": [], "cv": []}
-    for seq in pretrain.render_training_set(streets, 60, seed=100):
-        for item, truth in windows(seq, stand_in.patch):
-            encoding, flow = stand_in.predict(item["images"][None])
-            errors.append(flow_errors(flow, item, stand_in.patch))
-            solved = solve_window(
-                flow, item["flow_valid"], item["metric_depth"], seq.K, stand_in.patch, threshold_px
-            )
-            centres["network"].append(window_pose_errors(pretrain.encoding_poses(encoding)[0], truth)[0])
-            centres["probe"].append(
-                window_pose_errors(solved, truth)[0] if solved is not None else float("nan")
-            )
-            centres["cv"].append(
-                window_pose_errors(torch.from_numpy(constant_velocity(len(truth))), truth)[0]
-            )
-    cv = statistics.fmean(centres["cv"])
-    return {
-        "flow_l1": float(torch.cat(errors).mean()),
-        "network_centre_ratio": statistics.fmean(centres["network"]) / cv,
-        "probe_centre_ratio": statistics.fmean(centres["probe"]) / cv,
-    }
-
-
-def budget(stand_in: StandIn, noise_px=NOISE_PX, threshold_px: float = 3.0) -> dict[str, float]:
-    """Mean centre error (m), rotation error (deg) and their ratios for every row of the module
-    docstring, over the pre-training's held-out learning-curve windows; flow L1s in px."""
+def score(
+    stand_in: StandIn, sequences, window: int = 6, noise_px=(), threshold_px: float = 3.0
+) -> dict[str, float]:
+    """Mean centre error (m), rotation error (deg), their ratios (to constant velocity's centres, to
+    no rotation) and flow L1s (px) of every row of the module docstring, over the windows of
+    ``sequences`` (``(seed, sequence)`` pairs; the seed only seeds the noise)."""
     pretrain = pretrain_module()
     patch = stand_in.patch
     rows: dict[str, list[float]] = {}
@@ -195,20 +169,17 @@ def budget(stand_in: StandIn, noise_px=NOISE_PX, threshold_px: float = 3.0) -> d
         rows.setdefault(f"{name}_centre", []).append(centre)
         rows.setdefault(f"{name}_rotation", []).append(rotation)
 
-    for i, seed in enumerate(pretrain.CURVE_SEEDS):
-        route = ("junctions", "curves")[i % 2]
-        seq = render_sequence("clear", 60, size=pretrain.SIZE, seed=seed, route=route, stops=0)
-        for item, truth in windows(seq, patch, pretrain.CURVE_WINDOW):
+    for seed, seq in sequences:
+        for item, truth in windows(seq, patch, window):
             encoding, flow = stand_in.predict(item["images"][None])
-            depth, valid = item["metric_depth"], item["flow_valid"]
             add("network", pretrain.encoding_poses(encoding)[0], truth)
-            add("probe", solve_window(flow, valid, depth, seq.K, patch, threshold_px), truth)
-            add("exact", solve_window(item["flow"], valid, depth, seq.K, patch, threshold_px), truth)
+            add("probe", solve_window(flow, item["points"], seq.K, patch, threshold_px), truth)
+            add("exact", solve_window(item["flow"], item["points"], seq.K, patch, threshold_px), truth)
             flows.setdefault("probe", []).append(flow_errors(flow, item, patch))
             generator = torch.Generator().manual_seed(1000 * seed + len(rows["exact_centre"]))
             for sigma in noise_px:
                 noisy = item["flow"] + sigma / patch * torch.randn(item["flow"].shape, generator=generator)
-                add(f"noise{sigma}", solve_window(noisy, valid, depth, seq.K, patch, threshold_px), truth)
+                add(f"noise{sigma}", solve_window(noisy, item["points"], seq.K, patch, threshold_px), truth)
                 flows.setdefault(f"noise{sigma}", []).append(flow_errors(noisy, item, patch))
             cv = torch.from_numpy(constant_velocity(len(truth)))
             rows.setdefault("cv_centre", []).append(window_pose_errors(cv, truth)[0])
@@ -221,6 +192,25 @@ def budget(stand_in: StandIn, noise_px=NOISE_PX, threshold_px: float = 3.0) -> d
         mean[f"{name}_rotation_ratio"] = mean[f"{name}_rotation"] / mean["no_rotation"]
     mean["windows"] = len(rows["cv_centre"])
     return mean
+
+
+def budget(stand_in: StandIn, noise_px=NOISE_PX, threshold_px: float = 3.0) -> dict[str, float]:
+    """:func:`score` on the pre-training's held-out learning-curve windows, with the noise rows."""
+    pretrain = pretrain_module()
+    routes = [("junctions", "curves")[i % 2] for i in range(len(pretrain.CURVE_SEEDS))]
+    sequences = (
+        (seed, render_sequence("clear", 60, size=pretrain.SIZE, seed=seed, route=route, stops=0))
+        for seed, route in zip(pretrain.CURVE_SEEDS, routes)
+    )
+    return score(stand_in, sequences, pretrain.CURVE_WINDOW, noise_px, threshold_px)
+
+
+def training_streets(stand_in: StandIn, streets: int, threshold_px: float = 3.0) -> dict[str, float]:
+    """:func:`score` on windows of the first ``streets`` streets the pre-training rendered (seed 0):
+    next to the held-out values it says how much of the error is generalisation, not capacity."""
+    pretrain = pretrain_module()
+    data = pretrain.render_training_set(streets, 60, seed=100)
+    return score(stand_in, enumerate(data, start=100), threshold_px=threshold_px)
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -262,7 +252,7 @@ def main(argv: list[str] | None = None) -> int:
     if args.train_streets:
         trained = training_streets(stand_in, args.train_streets, args.threshold)
         print(
-            f"first {args.train_streets} training streets: flow probe L1 {trained['flow_l1']:.2f} px "
+            f"first {args.train_streets} training streets: flow probe L1 {trained['probe_flow_l1']:.2f} px "
             f"(held out {m['probe_flow_l1']:.2f}), centres / constant velocity: camera head "
             f"{trained['network_centre_ratio']:.2f} (held out {m['network_centre_ratio']:.2f}), "
             f"PnP on the probe {trained['probe_centre_ratio']:.2f} (held out {m['probe_centre_ratio']:.2f})"

@@ -48,7 +48,7 @@ def _flow(depth, poses, K, patch: int):
 def test_exact_per_pixel_correspondences_give_the_true_poses(pnp):
     depth, poses, K = _scene()
     flow, valid = _flow(depth, poses, K, patch=1)
-    solved = pnp.solve_window(flow, valid, depth, K, patch=1, threshold_px=0.5)
+    solved = pnp.solve_window(flow, pnp.patch_points(valid, depth, K, 1), K, patch=1, threshold_px=0.5)
     assert solved is not None
     assert torch.allclose(solved, poses, atol=1e-6)
 
@@ -56,7 +56,7 @@ def test_exact_per_pixel_correspondences_give_the_true_poses(pnp):
 def test_patch_pooled_correspondences_are_close_but_not_exact(pnp):
     depth, poses, K = _scene()
     flow, valid = _flow(depth, poses, K, patch=14)
-    solved = pnp.solve_window(flow, valid, depth, K, patch=14)
+    solved = pnp.solve_window(flow, pnp.patch_points(valid, depth, K, 14), K, patch=14)
     assert solved is not None
     angle = torch.rad2deg(rotation_angle(solved[1:, :3, :3].transpose(-1, -2) @ poses[1:, :3, :3]))
     assert float(angle.max()) < 0.3
@@ -67,7 +67,7 @@ def test_noisy_correspondences_give_worse_poses(pnp):
     depth, poses, K = _scene()
     flow, valid = _flow(depth, poses, K, patch=1)
     noisy = flow + 2.0 * torch.randn(flow.shape, generator=torch.Generator().manual_seed(0), dtype=flow.dtype)
-    solved = pnp.solve_window(noisy, valid, depth, K, patch=1, threshold_px=10.0)
+    solved = pnp.solve_window(noisy, pnp.patch_points(valid, depth, K, 1), K, patch=1, threshold_px=10.0)
     error = float((solved[1:, :3, 3] - poses[1:, :3, 3]).norm(dim=-1).max())
     assert 1e-4 < error < 0.5
 
@@ -77,16 +77,16 @@ def test_a_frame_with_too_few_patches_gives_no_solution(pnp):
     flow, valid = _flow(depth, poses, K, patch=14)
     valid[2] = False
     valid[2, 0, :5] = True  # five patches: PnP needs six
-    assert pnp.solve_window(flow, valid, depth, K, patch=14) is None
+    assert pnp.solve_window(flow, pnp.patch_points(valid, depth, K, 14), K, patch=14) is None
 
 
 def test_far_patches_are_left_out(pnp):
     depth, poses, K = _scene()
     depth[:, :, :42] = pnp.MAX_DEPTH + 1.0
-    flow, valid = _flow(depth, poses, K, patch=14)
-    (points, pixels), _ = pnp.patch_correspondences(flow, valid, depth, K, 14)
-    assert len(points) == valid[1].sum() // 2
-    assert bool((pixels[:, 0] > 42 - 14).all())
+    _, valid = _flow(depth, poses, K, patch=14)
+    (points, centres, keep), _ = pnp.patch_points(valid, depth, K, 14)
+    assert len(points) == len(centres) == keep.sum() == valid[1].sum() // 2
+    assert bool((centres[:, 0] > 42 - 14).all())
 
 
 def test_the_probe_loads_from_safetensors_and_from_a_state(pnp, tmp_path: Path):
@@ -109,4 +109,4 @@ def test_the_packaged_camera_head_reads_out_what_its_probe_knows(pnp):
     assert 0.8 < m["probe_centre_ratio"] / m["network_centre_ratio"] < 1.25
     assert m["noise1.0_centre_ratio"] < m["probe_centre_ratio"]
     trained = pnp.training_streets(stand_in, 2)
-    assert trained["flow_l1"] < m["probe_flow_l1"]  # it knows its own streets better
+    assert trained["probe_flow_l1"] < m["probe_flow_l1"]  # it knows its own streets better

@@ -194,7 +194,7 @@ def test_resume_with_steps_retargets_the_schedule(script, tmp_path, monkeypatch)
     assert not empty.exists()  # nothing written for a run that cannot resume
 
 
-def test_resume_with_sequences_renders_more_streets(script, tmp_path, monkeypatch):
+def test_resume_with_sequences_renders_more_streets(script, tmp_path, monkeypatch, capsys):
     """--resume --sequences N: the saved run continues on N training streets, the first ones the same."""
     monkeypatch.setattr(script, "CURVE_SEEDS", (9101,))
     rendered = []
@@ -216,3 +216,4 @@ def test_resume_with_sequences_renders_more_streets(script, tmp_path, monkeypatc
     assert script.parse_args(["--state", str(tmp_path), "--resume", "--sequences", "5"]).resume_sequences == 5
     with pytest.raises(SystemExit):
         script.parse_args(["--sequences", "0"])
+    assert "--sequences 0: expected at least 1 training street" in capsys.readouterr().err
