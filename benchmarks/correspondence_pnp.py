@@ -51,7 +51,7 @@ from gpa_adapt.synth import render_sequence
 
 ROOT = Path(__file__).resolve().parents[1]
 PACKAGED = ROOT / "src" / "gpa_adapt" / "assets" / "demo-clear.safetensors"
-PACKAGED_STATE = ROOT / "benchmarks" / "results" / "pretrain_streets" / "state.pt"  # its run, probe included
+PACKAGED_STATE = ROOT / "benchmarks" / "results" / "pretrain_640" / "state.pt"  # its run, probe included
 NOISE_PX = (0.25, 0.5, 1.0, 2.0, 3.0)
 MAX_DEPTH = 80.0  # metres: patches farther away (distant facades, sky) are left out, as in pre-training
 

@@ -47,7 +47,7 @@ def fingerprint(loss: GPALoss) -> str:
 
 
 def test_every_paper_ablation_changes_the_bench_loss(benchmark):
-    full = fingerprint(GPALoss())
+    full = fingerprint(GPALoss.from_config(dict(load_recipe("bench").loss)))
     seen = set()
     for name in benchmark.PAPER_TABLE_IV:
         overrides = benchmark.ablation_overrides(name)

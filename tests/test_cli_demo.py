@@ -30,9 +30,9 @@ def test_demo_pipeline_reports_before_and_after(tmp_path):
 @pytest.mark.xfail(
     strict=True,
     reason="issue 20 is open: on this snowy turning target (a domain the packaged stand-in was not "
-    "pre-trained on) the adaptation improves on VGGT's reading (2.47 m -> 2.30 m) but is only level with "
-    "the GPA reading (2.30 m) and behind constant velocity (2.10 m); strict, so the day it passes the "
-    "marker has to go",
+    "pre-trained on) the bench recipe, chosen on the whole suite, makes the trajectory worse (before "
+    "2.68 m VGGT reading, 2.53 m GPA reading; after 2.73 m) and constant velocity (2.10 m) is better; "
+    "strict, so the day it passes the marker has to go",
 )
 def test_demo_adaptation_beats_before_and_constant_velocity(tmp_path):
     """The full demo recipe on its fixed target (a 90-degree junction turn with speed changes): the

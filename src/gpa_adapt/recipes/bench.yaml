@@ -19,12 +19,23 @@
 #
 # Step budget: a short, gentle adaptation (150 steps at lr 5e-5; global-attention blocks at a tenth
 # of that through base's lr_scale, frame blocks frozen).
+#
+# Objective: the paper's, without the confidence term (loss.terms.conf.enabled: false; candidate K
+# of benchmarks/RESULTS.md). The stand-in's pre-trained confidence (mean C 6-10) is otherwise pulled
+# to the GPA optimum in the first steps, and that, not view synthesis, is what the early gradient
+# does. With the current packaged file, 3 training seeds on the suite: mean ATE after 1.137 m against
+# 1.190 m with the term (lower on 8 of 9 targets), depth AbsRel 0.232 against 0.235; it loses the
+# snowy junction targets (the demo's among them). The real-checkpoint recipes keep the full objective.
 defaults: [base]
 backbone:
   source: demo
   init: full
 freeze:
   train: [aggregator.global_blocks.*, camera_head, depth_head]
+loss:
+  terms:
+    conf:
+      enabled: false
 heads:
   min_depth: 0.05
   max_depth: 80.0
