@@ -115,6 +115,7 @@ class Settings:
     max_window: int = 6
     max_step: int = 3
     rotation_jitter: float = 0.0
+    color_jitter: float = 0.0  # fraction of windows with one photometric change for all their frames
     device: str = "cpu"
     precision: str = "fp32"
     schedule_minutes: float = 0.0  # > 0: warm-up and cosine over this much wall clock, not ``steps``
@@ -212,6 +213,26 @@ def render_training_set(count: int, frames: int, seed: int, margin: bool = False
         return list(pool.map(job, range(count)))
 
 
+COLOR_JITTER = {"brightness": (0.35, 1.3), "contrast": (0.5, 1.3), "gain": (0.85, 1.15)}
+"""Ranges of :func:`jitter_colors`: brightness and contrast factors, per-channel gain."""
+
+
+def jitter_colors(frames: torch.Tensor, generator: torch.Generator) -> torch.Tensor:
+    """One random photometric change for every frame of a window ``(S, 3, H, W)`` in [0, 1]: a
+    brightness factor, a contrast factor about the window's mean and a per-channel gain, drawn from
+    :data:`COLOR_JITTER`. The same change for all frames keeps them photometrically consistent, so
+    the network sees darker, flatter or tinted streets (dusk, snow) without their geometry changing."""
+
+    def uniform(low: float, high: float, *shape: int) -> torch.Tensor:
+        return low + (high - low) * torch.rand(*shape, generator=generator)
+
+    brightness = uniform(*COLOR_JITTER["brightness"], 1)
+    contrast = uniform(*COLOR_JITTER["contrast"], 1)
+    gain = uniform(*COLOR_JITTER["gain"], 3).view(1, 3, 1, 1)
+    mean = frames.mean()
+    return ((frames - mean) * contrast + mean).mul(brightness * gain).clamp(0.0, 1.0)
+
+
 def _jitter_rotations(frames: int, generator: torch.Generator) -> torch.Tensor:
     """``(frames, 3, 3)`` independent turns, uniform within :data:`JITTER_DEG` per axis."""
     limit = torch.deg2rad(torch.tensor(JITTER_DEG, dtype=torch.float64))
@@ -294,11 +315,13 @@ def sample_batch(
     rotation_jitter: float = 0.0,
     with_points: bool = False,
     patch: int = 0,
+    color_jitter: float = 0.0,
 ) -> dict[str, torch.Tensor]:
     """Random windows (frame step 1 to ``max_step``) with VGGT-normalised ground truth.
 
     With ``rotation_jitter > 0`` the sequences must carry :data:`MARGIN`; that fraction of the
-    windows is seen through turned cameras, the rest through the plain centre crop.
+    windows is seen through turned cameras, the rest through the plain centre crop. With
+    ``color_jitter > 0`` that fraction of the windows gets :func:`jitter_colors` (targets unchanged).
 
     Returns ``images (B, S, 3, H, W)``, ``pose_enc (B, S, 9)``, ``depth (B, S, H, W)`` (0 = invalid)
     and, ``with_points``, ``points (B, S, H, W, 3)`` and ``point_valid (B, S, H, W)`` (with a
@@ -315,6 +338,8 @@ def sample_batch(
             turned = float(torch.rand(1, generator=generator)) < rotation_jitter
             turns = _jitter_rotations(window, generator) if turned else torch.eye(3).expand(window, 3, 3)
             frames, depth, poses, K = rotated_views(frames, depth.float(), poses, K, turns, SIZE)
+        if color_jitter > 0 and float(torch.rand(1, generator=generator)) < color_jitter:
+            frames = jitter_colors(frames, generator)
         items.append(window_targets(frames, depth, poses, K, with_points, patch))
     return {key: torch.stack([item[key] for item in items]) for key in items[0]}
 
@@ -566,6 +591,7 @@ def train(
     render_workers: int = 1,
     schedule_steps: int | None = None,
     sequences: int | None = None,
+    color_jitter: float | None = None,
 ) -> tuple[torch.nn.Module, bool]:
     """Pre-train (or continue) for this sitting (``minutes`` of wall clock or ``sitting_steps``
     steps, whichever ends first); returns ``(model in eval mode, schedule finished)``.
@@ -573,7 +599,8 @@ def train(
     ``schedule_steps`` on a resumed run re-targets its schedule (the cosine continues from the
     current step towards the new end), e.g. to finish a long CPU run sooner. ``sequences`` on a
     resumed run changes how many training streets are rendered (the first ones are the same
-    streets as before): the network and optimiser continue on a larger (or smaller) set."""
+    streets as before): the network and optimiser continue on a larger (or smaller) set;
+    ``color_jitter`` on a resumed run changes the fraction of photometrically jittered windows."""
     state = TrainState(state_dir)
     saved = state.load() if resume else None
     if saved is not None:
@@ -588,6 +615,9 @@ def train(
         if sequences is not None and sequences != settings.sequences:
             print(f"training streets: {settings.sequences} -> {sequences}", flush=True)
             settings = dataclasses.replace(settings, sequences=sequences)
+        if color_jitter is not None and color_jitter != settings.color_jitter:
+            print(f"colour-jittered windows: {settings.color_jitter} -> {color_jitter}", flush=True)
+            settings = dataclasses.replace(settings, color_jitter=color_jitter)
     device = torch.device(settings.device)
     torch.manual_seed(settings.seed)
     generator = torch.Generator().manual_seed(settings.seed)
@@ -637,7 +667,7 @@ def train(
         window = sample_window_length(settings, generator)
         batch = sample_batch(
             data, settings.batch, window, generator, settings.max_step, settings.rotation_jitter, with_points,
-            patch,
+            patch, settings.color_jitter,
         )  # fmt: skip
         batch = {key: value.to(device) for key, value in batch.items()}
         with autocast:
@@ -750,6 +780,11 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
     add("--max-window", type=int, default=defaults.max_window, help="longest training window")
     add("--max-step", type=int, default=defaults.max_step, help="largest frame step inside a window")
     add("--rotation-jitter", type=float, default=0.0, help="fraction of windows seen through turned cameras")
+    add(
+        "--color-jitter",
+        type=float,
+        help="fraction of windows with one brightness / contrast / tint change (default 0; --resume: new)",
+    )
     add("--seed", type=int, default=defaults.seed, help="random seed")
     add("--device", default=defaults.device, help="cpu or cuda")
     add("--precision", choices=("fp32", "bf16"), default=defaults.precision, help="bf16 = autocast")
@@ -775,6 +810,11 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
         parser.error("--resume needs --state DIR")
     args.schedule_steps = steps_given if args.resume else None
     args.resume_sequences = args.sequences if args.resume else None
+    args.resume_color_jitter = args.color_jitter if args.resume else None
+    if args.color_jitter is None:
+        args.color_jitter = defaults.color_jitter
+    if not 0.0 <= args.color_jitter <= 1.0:
+        parser.error(f"--color-jitter {args.color_jitter}: expected a fraction between 0 and 1")
     if args.steps is None:
         args.steps = defaults.steps
     if args.sequences is None:
@@ -801,6 +841,7 @@ def main(argv: list[str] | None = None) -> Path | None:
             render_workers=args.render_workers,
             schedule_steps=args.schedule_steps,
             sequences=args.resume_sequences,
+            color_jitter=args.resume_color_jitter,
         )
     except ResumeError as error:
         raise SystemExit(f"make_demo_checkpoint.py: {error}") from None

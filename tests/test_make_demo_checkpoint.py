@@ -217,3 +217,53 @@ def test_resume_with_sequences_renders_more_streets(script, tmp_path, monkeypatc
     with pytest.raises(SystemExit):
         script.parse_args(["--sequences", "0"])
     assert "--sequences 0: expected at least 1 training street" in capsys.readouterr().err
+
+
+def test_colour_jitter_changes_a_window_once_and_leaves_its_targets(script):
+    """--color-jitter: one brightness / contrast / tint change shared by a window's frames (so they
+    stay photometrically consistent), within COLOR_JITTER's ranges; geometry targets unchanged, and
+    a run without it draws exactly the windows it drew before the option existed."""
+    flat = torch.full((3, 3, 4, 5), 0.5)  # three identical frames
+    out = script.jitter_colors(flat, torch.Generator().manual_seed(3))
+    torch.testing.assert_close(out[0], out[1])
+    torch.testing.assert_close(out[0], out[2])
+    low = 0.5 * script.COLOR_JITTER["brightness"][0] * script.COLOR_JITTER["gain"][0]
+    high = 0.5 * script.COLOR_JITTER["brightness"][1] * script.COLOR_JITTER["gain"][1]
+    assert bool(((out >= low) & (out <= high)).all())
+    assert float((out - 0.5).abs().amax()) > 1e-3  # it did change the window
+    ramp = torch.linspace(0, 1, 60).view(1, 1, 3, 20).expand(2, 3, 3, 20)
+    jittered = script.jitter_colors(ramp, torch.Generator().manual_seed(4))
+    assert bool(((jittered >= 0) & (jittered <= 1)).all())
+    torch.testing.assert_close(jittered[0], jittered[1])
+
+    data = script.render_training_set(1, 8, seed=100)
+    before = script.sample_batch(data, 2, 3, torch.Generator().manual_seed(0))
+    off = script.sample_batch(data, 2, 3, torch.Generator().manual_seed(0), color_jitter=0.0)
+    on = script.sample_batch(data, 2, 3, torch.Generator().manual_seed(0), color_jitter=1.0)
+    for key in before:
+        torch.testing.assert_close(off[key], before[key])
+    assert float((on["images"] - before["images"]).abs().amax()) > 1e-3
+    torch.testing.assert_close(on["pose_enc"][0], before["pose_enc"][0])  # first window: same draw
+    torch.testing.assert_close(on["depth"][0], before["depth"][0])
+
+
+def test_colour_jitter_flag_is_checked_and_resumable(script, tmp_path, monkeypatch, capsys):
+    monkeypatch.setattr(script, "CURVE_SEEDS", (9101,))
+    settings = script.Settings(steps=10, sequences=1, frames=10, batch=1, max_window=3)
+    quick = {"sitting_steps": 1, "eval_every": 100, "curve_frames": 10}
+    script.train(settings, tmp_path, **quick)
+    script.train(settings, tmp_path, resume=True, color_jitter=0.5, **quick)
+    saved = torch.load(tmp_path / "state.pt", weights_only=True)
+    assert saved["step"] == 2 and saved["settings"]["color_jitter"] == 0.5
+    assert "colour-jittered windows: 0.0 -> 0.5" in capsys.readouterr().out
+    assert script.parse_args([]).color_jitter == 0.0
+    assert script.parse_args(["--color-jitter", "0.5"]).color_jitter == 0.5
+    args = script.parse_args(["--state", str(tmp_path), "--resume"])
+    assert args.resume_color_jitter is None
+    assert (
+        script.parse_args(["--state", str(tmp_path), "--resume", "--color-jitter", "0.3"]).resume_color_jitter
+        == 0.3
+    )
+    with pytest.raises(SystemExit):
+        script.parse_args(["--color-jitter", "1.5"])
+    assert "--color-jitter 1.5: expected a fraction between 0 and 1" in capsys.readouterr().err
