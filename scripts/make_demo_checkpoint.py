@@ -612,12 +612,14 @@ def train(
                     f"{saved['step']}; a resumed schedule must end later than that"
                 )
             settings = dataclasses.replace(settings, steps=schedule_steps)
-        if sequences is not None and sequences != settings.sequences:
-            print(f"training streets: {settings.sequences} -> {sequences}", flush=True)
-            settings = dataclasses.replace(settings, sequences=sequences)
-        if color_jitter is not None and color_jitter != settings.color_jitter:
-            print(f"colour-jittered windows: {settings.color_jitter} -> {color_jitter}", flush=True)
-            settings = dataclasses.replace(settings, color_jitter=color_jitter)
+        changes = {
+            "sequences": ("training streets", sequences),
+            "color_jitter": ("colour-jittered windows", color_jitter),
+        }
+        for name, (label, value) in changes.items():
+            if value is not None and value != getattr(settings, name):
+                print(f"{label}: {getattr(settings, name)} -> {value}", flush=True)
+                settings = dataclasses.replace(settings, **{name: value})
     device = torch.device(settings.device)
     torch.manual_seed(settings.seed)
     generator = torch.Generator().manual_seed(settings.seed)
